@@ -1,0 +1,42 @@
+"""Micro-benchmarks of runtime stages (not timed tests): `scflow2 bench render`."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import trimesh
+
+from .geometry.se3 import make_pose, random_rotation
+from .render import PreparedMesh, render, set_render_threads
+
+
+def _median_ms(fn, repeats: int) -> float:
+    fn()  # warm-up (BVH build, caches)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - t0) * 1000)
+    return float(np.median(times))
+
+
+def bench_render(faces: int = 100_000, repeats: int = 30, threads: int = 1) -> dict[str, float]:
+    """Median render time (ms) of a ~`faces`-face sphere-like mesh filling a 128^2 crop and a
+    640x480 frame, on however many threads numpy/embree use (embreex is single-threaded)."""
+    set_render_threads(threads)
+    sub = int(np.clip(np.round(np.log(faces / 20) / np.log(4)), 1, 8))
+    mesh = trimesh.creation.icosphere(subdivisions=sub, radius=0.08)
+    rng = np.random.default_rng(0)
+    verts = mesh.vertices * (1 + 0.15 * np.sin(5 * mesh.vertices[:, :1] / 0.08))
+    pm = PreparedMesh(trimesh.Trimesh(verts, mesh.faces, process=False))
+    T = make_pose(random_rotation(rng), [0.0, 0.0, 0.6])
+    f = 0.6 * 128 / (1.1 * 2 * 0.08 * 1.15)
+    K_crop = np.array([[f, 0, 63.5], [0, f, 63.5], [0, 0, 1]])
+    K_full = np.array([[572.4, 0, 325.3], [0, 573.6, 242.0], [0, 0, 1]])
+    return {
+        "faces": float(len(mesh.faces)),
+        "threads": float(threads),
+        "crop_128_ms": _median_ms(lambda: render(pm, K_crop, T, (128, 128)), repeats),
+        "full_640x480_ms": _median_ms(lambda: render(pm, K_full, T, (480, 640)), repeats),
+    }

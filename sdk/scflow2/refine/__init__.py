@@ -1,0 +1,1 @@
+"""Refinement stage: crop from the initial pose, pose-induced flow, the refine loop."""

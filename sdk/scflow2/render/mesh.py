@@ -1,0 +1,166 @@
+"""A mesh prepared once for ray casting and shading, reused across render calls.
+
+Convention: vertices in metres, in the object frame. Appearance is one of: a uniform
+colour, per-vertex colours, a UV texture, or a callable albedo(xyz_obj, normal_obj) for
+procedural textures (training data).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import trimesh
+from trimesh.ray.ray_pyembree import RayMeshIntersector
+
+from ..errors import InputError
+
+AlbedoFn = Callable[[np.ndarray, np.ndarray], np.ndarray]  # (N,3) xyz, (N,3) n -> (N,3) [0,1]
+MAX_MESH_EXTENT_M = 10.0  # larger than this is almost surely millimetres
+DEFAULT_GREY = (0.7, 0.7, 0.7)
+
+
+@dataclass(frozen=True)
+class Appearance:
+    """How a mesh is coloured. Exactly one source is used, in this order of precedence:
+    albedo_fn, texture (+ uv), vertex_colors, color."""
+
+    color: tuple[float, float, float] = DEFAULT_GREY
+    vertex_colors: np.ndarray | None = None  # (V, 3) float in [0, 1]
+    uv: np.ndarray | None = None  # (V, 2) float, origin bottom-left (trimesh/OBJ convention)
+    texture: np.ndarray | None = None  # (Ht, Wt, 3) float in [0, 1]
+    albedo_fn: AlbedoFn | None = None
+
+
+def appearance_from_trimesh(mesh: trimesh.Trimesh) -> Appearance:
+    """mesh: trimesh with optional visuals -> the Appearance it carries (grey if none)."""
+    visual = mesh.visual
+    try:
+        if visual.kind == "texture" and visual.uv is not None:
+            mat = visual.material
+            img = getattr(mat, "image", None) or getattr(mat, "baseColorTexture", None)
+            if img is not None:
+                tex = np.asarray(img.convert("RGB"), dtype=np.float32) / 255.0
+                return Appearance(uv=np.asarray(visual.uv, np.float64), texture=tex)
+            visual = visual.to_color()
+        if visual.kind in ("vertex", "face"):
+            vc = np.asarray(visual.vertex_colors, np.float32)[:, :3] / 255.0
+            return Appearance(vertex_colors=vc)
+    except (AttributeError, ValueError):
+        pass
+    return Appearance()
+
+
+class PreparedMesh:
+    """A validated mesh with its Embree BVH (built lazily, once) and appearance.
+
+    mesh: a `trimesh.Trimesh` in metres, or a path to a mesh file (see `units`).
+    units: "m" or "mm"; a path or mesh in millimetres is scaled to metres here.
+    """
+
+    def __init__(
+        self,
+        mesh: trimesh.Trimesh | str | Path,
+        appearance: Appearance | None = None,
+        units: str = "m",
+        name: str | None = None,
+    ):
+        if isinstance(mesh, (str, Path)):
+            path = Path(mesh)
+            if not path.exists():
+                raise InputError(f"mesh file {path} does not exist; pass an existing .ply/.obj/.stl path.")
+            try:
+                mesh = trimesh.load(path, force="mesh", process=False)
+            except Exception as exc:  # trimesh raises many types on bad files
+                raise InputError(f"mesh file {path} could not be read: {exc}") from exc
+            name = name or path.stem
+        if not isinstance(mesh, trimesh.Trimesh):
+            raise InputError(f"mesh must be a trimesh.Trimesh, a path or a PreparedMesh, got {type(mesh).__name__}.")
+        if units not in ("m", "mm"):
+            raise InputError(f"units must be 'm' or 'mm', got {units!r}.")
+        vertices = np.asarray(mesh.vertices, dtype=np.float64)
+        faces = np.asarray(mesh.faces, dtype=np.int64)
+        if faces.ndim != 2 or len(faces) == 0:
+            raise InputError("mesh has no faces; pass a triangle mesh (point clouds cannot be rendered).")
+        if not np.all(np.isfinite(vertices)):
+            raise InputError("mesh has NaN or inf vertices; clean the mesh (e.g. trimesh's remove_infinite_values).")
+        if faces.min() < 0 or faces.max() >= len(vertices):
+            raise InputError("mesh faces index vertices that do not exist; repair the mesh file.")
+        if units == "mm":
+            vertices = vertices / 1000.0
+        extent = float(np.ptp(vertices, axis=0).max())
+        if extent > MAX_MESH_EXTENT_M:
+            raise InputError(
+                f"mesh is {extent:.1f} m across; it looks like millimetres: pass units='mm' "
+                "or scale the vertices by 1/1000."
+            )
+        if extent <= 0:
+            raise InputError("mesh is degenerate (all vertices coincide).")
+        self.name = name or "mesh"
+        self.vertices = vertices
+        self.faces = faces
+        self.appearance = appearance if appearance is not None else appearance_from_trimesh(mesh)
+        self._trimesh = trimesh.Trimesh(vertices, faces, process=False)
+
+    @property
+    def trimesh(self) -> trimesh.Trimesh:
+        """The geometry as a trimesh (metres, no visuals)."""
+        return self._trimesh
+
+    @cached_property
+    def face_normals(self) -> np.ndarray:
+        """(F, 3) float64 unit face normals, object frame (zero for degenerate faces)."""
+        v = self.vertices[self.faces]
+        n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+        norm = np.linalg.norm(n, axis=1, keepdims=True)
+        return np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
+
+    @cached_property
+    def face_vertices(self) -> np.ndarray:
+        """(F, 3, 3) float64 triangle corners, object frame."""
+        return self.vertices[self.faces]
+
+    @cached_property
+    def embree(self):
+        """trimesh's embreex scene wrapper (vertices shifted by `.origin`, scaled by `.scale`).
+
+        Built on first use and kept: trimesh's own cache re-hashes the mesh on every access."""
+        return RayMeshIntersector(self._trimesh)._scene
+
+    @cached_property
+    def sample_points(self) -> np.ndarray:
+        """(<=1000, 3) vertices drawn once (seed 0), used for crop boxes."""
+        rng = np.random.default_rng(0)
+        n = len(self.vertices)
+        idx = rng.choice(n, size=min(n, 1000), replace=False)
+        return self.vertices[idx]
+
+    @cached_property
+    def bbox_corners(self) -> np.ndarray:
+        """(8, 3) corners of the axis-aligned box in the object frame."""
+        lo, hi = self.vertices.min(0), self.vertices.max(0)
+        return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+
+    @cached_property
+    def diameter(self) -> float:
+        """Max distance between two vertices, metres (over the convex hull's vertices)."""
+        try:
+            pts = self._trimesh.convex_hull.vertices
+        except Exception:  # degenerate (planar) meshes have no 3-D hull
+            pts = self.vertices
+        if len(pts) > 3000:
+            pts = pts[np.random.default_rng(0).choice(len(pts), 3000, replace=False)]
+        d2 = ((pts[:, None, :] - pts[None, :, :]) ** 2).sum(-1)
+        return float(np.sqrt(d2.max()))
+
+
+def as_prepared(mesh, name: str = "mesh") -> PreparedMesh:
+    """mesh: PreparedMesh | trimesh.Trimesh | path -> PreparedMesh (no copy if prepared)."""
+    if isinstance(mesh, PreparedMesh):
+        return mesh
+    if isinstance(mesh, (trimesh.Trimesh, str, Path)):
+        return PreparedMesh(mesh)
+    raise InputError(f"{name} must be a trimesh.Trimesh, a mesh file path or a PreparedMesh, got {type(mesh).__name__}.")

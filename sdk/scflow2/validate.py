@@ -1,0 +1,114 @@
+"""Checks at the public boundary: each raises `InputError` naming the argument and the fix.
+
+Inside the package the checked values are trusted; these run once per public call.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import InputError
+
+ROTATION_TOL = 1e-6
+MIN_DEPTH_M = 0.01  # an object closer than 1 cm to the camera centre is rejected
+
+
+def check_K(K, name: str = "K") -> np.ndarray:
+    """K: (3, 3) finite intrinsics with positive focal lengths -> float64 copy."""
+    K = np.asarray(K)
+    if K.shape != (3, 3):
+        raise InputError(f"{name} must be a (3, 3) intrinsics matrix, got shape {K.shape}.")
+    if not np.issubdtype(K.dtype, np.number):
+        raise InputError(f"{name} must be numeric, got dtype {K.dtype}.")
+    K = K.astype(np.float64)
+    if not np.all(np.isfinite(K)):
+        raise InputError(f"{name} contains NaN or inf; pass the camera's finite intrinsics.")
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise InputError(
+            f"{name} has non-positive focal length (fx={K[0, 0]:g}, fy={K[1, 1]:g}); "
+            "pass the OpenCV pinhole matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0."
+        )
+    if not np.allclose(K[2], [0, 0, 1]) or abs(K[1, 0]) > 1e-9:
+        raise InputError(f"{name} must have last row [0, 0, 1] and K[1, 0] = 0, got {K.tolist()}.")
+    return K
+
+
+def check_pose(T, name: str = "pose") -> np.ndarray:
+    """T: (4, 4) rigid transform (orthonormal R with det +1, last row [0, 0, 0, 1]) -> float64."""
+    T = np.asarray(T)
+    if T.shape != (4, 4):
+        raise InputError(f"{name} must be a (4, 4) matrix T_cam_obj, got shape {T.shape}.")
+    if not np.issubdtype(T.dtype, np.number):
+        raise InputError(f"{name} must be numeric, got dtype {T.dtype}.")
+    T = T.astype(np.float64)
+    if not np.all(np.isfinite(T)):
+        raise InputError(f"{name} contains NaN or inf; pass a finite rigid transform.")
+    R = T[:3, :3]
+    err = np.abs(R.T @ R - np.eye(3)).max()
+    if err > ROTATION_TOL or abs(np.linalg.det(R) - 1) > ROTATION_TOL:
+        raise InputError(
+            f"{name} is not rigid: R^T R deviates from I by {err:.2e}, det(R) = "
+            f"{np.linalg.det(R):.6f} (need orthonormal R with det +1 within {ROTATION_TOL:g}); "
+            "re-orthonormalise it (e.g. with an SVD) before calling."
+        )
+    if not np.allclose(T[3], [0, 0, 0, 1]):
+        raise InputError(f"{name} must have last row [0, 0, 0, 1], got {T[3].tolist()}.")
+    return T
+
+
+def check_in_front(T_cam_obj: np.ndarray, name: str = "pose") -> None:
+    """The object origin must lie in front of the camera (Z > MIN_DEPTH_M)."""
+    z = T_cam_obj[2, 3]
+    if z <= MIN_DEPTH_M:
+        raise InputError(
+            f"{name} puts the object at Z = {z:.4f} m, behind or at the camera; poses are "
+            "T_cam_obj in metres with +Z forward (did you pass T_obj_cam or millimetres?)."
+        )
+
+
+def check_image_size(size, name: str = "size") -> tuple[int, int]:
+    """size: (H, W) positive ints -> tuple."""
+    try:
+        h, w = (int(s) for s in size)
+    except (TypeError, ValueError):
+        raise InputError(f"{name} must be (height, width) integers, got {size!r}.") from None
+    if h <= 0 or w <= 0 or h > 16384 or w > 16384:
+        raise InputError(f"{name} must be positive and at most 16384, got {(h, w)}.")
+    return h, w
+
+
+def check_rgb(rgb, name: str = "rgb") -> np.ndarray:
+    """rgb: (H, W, 3) uint8, RGB order."""
+    rgb = np.asarray(rgb)
+    if rgb.ndim != 3 or rgb.shape[2] != 3:
+        hint = " (channels-first? transpose to (H, W, 3))" if rgb.ndim == 3 and rgb.shape[0] == 3 else ""
+        raise InputError(f"{name} must be (H, W, 3) uint8 RGB, got shape {rgb.shape}{hint}.")
+    if rgb.dtype != np.uint8:
+        raise InputError(
+            f"{name} must be uint8 in [0, 255], got dtype {rgb.dtype}; for float images in "
+            "[0, 1] pass (img * 255).round().astype(np.uint8)."
+        )
+    return rgb
+
+
+def check_depth(depth, shape: tuple[int, int] | None = None, name: str = "depth") -> np.ndarray:
+    """depth: (H, W) float metres, 0 = invalid; NaN/inf/negative become invalid (0).
+
+    Raises when the values look like millimetres (median valid depth above 20 m).
+    """
+    depth = np.asarray(depth)
+    if depth.ndim != 2:
+        raise InputError(f"{name} must be a (H, W) array in metres, got shape {depth.shape}.")
+    if shape is not None and depth.shape != tuple(shape):
+        raise InputError(f"{name} has shape {depth.shape} but rgb is {tuple(shape)}; register them.")
+    if not np.issubdtype(depth.dtype, np.number):
+        raise InputError(f"{name} must be numeric, got dtype {depth.dtype}.")
+    depth = depth.astype(np.float32)
+    depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
+    valid = depth[depth > 0]
+    if valid.size and np.median(valid) > 20.0:
+        raise InputError(
+            f"{name} looks like millimetres (median {np.median(valid):.0f}); the SDK expects "
+            "metres: pass depth_mm / 1000 (or depth_raw * depth_scale / 1000 for BOP data)."
+        )
+    return depth

@@ -1,0 +1,54 @@
+"""Shared, generated fixtures: meshes, cameras, poses. Hermetic and CPU-only."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from scflow2.geometry.se3 import make_pose, random_rotation
+from scflow2.render import PreparedMesh
+
+REPO = Path(__file__).resolve().parents[1]
+LMO_DIR = REPO.parent / "shared" / "data" / "lmo_real_frame"
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(12345)
+
+
+@pytest.fixture(scope="session")
+def box_mesh() -> PreparedMesh:
+    """A 10 x 6 x 4 cm box centred at the origin."""
+    return PreparedMesh(trimesh.creation.box(extents=(0.10, 0.06, 0.04)), name="box")
+
+
+@pytest.fixture(scope="session")
+def sphere_mesh() -> PreparedMesh:
+    """A 5 cm radius icosphere (20k faces)."""
+    return PreparedMesh(trimesh.creation.icosphere(subdivisions=5, radius=0.05), name="sphere")
+
+
+@pytest.fixture(scope="session")
+def bumpy_mesh() -> PreparedMesh:
+    """An asymmetric, textured-by-vertex-colour blob (~5k faces), 12 cm across."""
+    m = trimesh.creation.icosphere(subdivisions=4, radius=0.05)
+    v = m.vertices
+    v = v * (1 + 0.25 * np.sin(7 * v[:, :1] / 0.05) * np.cos(5 * v[:, 1:2] / 0.05)) * [1.2, 0.9, 0.7]
+    colors = (0.5 + 0.5 * np.sin(v * 60)) * 255
+    mesh = trimesh.Trimesh(v, m.faces, vertex_colors=colors.astype(np.uint8), process=False)
+    return PreparedMesh(mesh, name="bumpy")
+
+
+@pytest.fixture(scope="session")
+def K_vga() -> np.ndarray:
+    """640 x 480 intrinsics (LM-like)."""
+    return np.array([[572.4, 0.0, 325.3], [0.0, 573.6, 242.0], [0.0, 0.0, 1.0]])
+
+
+def random_pose(rng: np.random.Generator, z: float = 0.6, xy: float = 0.05) -> np.ndarray:
+    """A random rotation at about z metres in front of the camera."""
+    return make_pose(random_rotation(rng), [rng.uniform(-xy, xy), rng.uniform(-xy, xy), z])

@@ -1,0 +1,103 @@
+"""Crop from the initial pose (K' = A K, warps with exactly A) and the pose-induced flow."""
+
+import numpy as np
+import pytest
+
+from scflow2 import InputError
+from scflow2.geometry import make_pose, project, scale_intrinsics, se3_act, so3_exp
+from scflow2.refine.crop import (
+    CropBox, crop_box_from_pose, dilate_mask, scaled_box, warp_depth, warp_mask, warp_rgb,
+)
+from scflow2.refine.induced_flow import pose_induced_flow
+from scflow2.render import render
+
+
+def test_box_is_square_and_contains_projection(bumpy_mesh, K_vga):
+    T = make_pose(so3_exp([0.2, 0.1, 0.3]), [0.03, -0.02, 0.6])
+    box = crop_box_from_pose(bumpy_mesh, K_vga, T, rho=1.1, size=128)
+    uv = project(K_vga, se3_act(T, bumpy_mesh.sample_points))
+    assert np.all(uv >= [box.x_lo, box.y_lo]) and np.all(uv <= [box.x_lo + box.side, box.y_lo + box.side])
+    span = (uv.max(0) - uv.min(0)).max()
+    assert box.side == pytest.approx(1.1 * span)
+    # K' maps the projected points into the crop consistently with A.
+    uv_crop = project(box.K_crop(K_vga), se3_act(T, bumpy_mesh.sample_points))
+    homo = np.c_[uv, np.ones(len(uv))] @ box.A.T
+    np.testing.assert_allclose(uv_crop, homo[:, :2], atol=1e-9)
+    assert np.all((uv_crop > -0.5) & (uv_crop < 127.5))
+
+
+def test_warps_use_exactly_A_and_pad_outside():
+    h, w = 60, 80
+    yy, xx = np.mgrid[0:h, 0:w]
+    rgb = np.stack([xx * 3 % 256, yy * 4 % 256, np.full_like(xx, 7)], -1).astype(np.uint8)
+    depth = (0.5 + 0.001 * xx + 0.01 * yy).astype(np.float32)
+    box = CropBox(-10.5, 20.5, 32.0, 32)  # one image pixel per crop pixel, partly outside (left)
+    d = warp_depth(depth, box)
+    # crop pixel (i, j) <- image pixel (x_lo + 0.5 + j, y_lo + 0.5 + i) = (j - 10, i + 21)
+    np.testing.assert_allclose(d[:, 10:], depth[21:53, 0:22])
+    assert np.all(d[:, :10] == 0)  # padded, not clipped or shifted
+    c = warp_rgb(rgb, box)
+    np.testing.assert_array_equal(c[:, 10:], rgb[21:53, 0:22])
+    assert np.all(c[:, :10] == 0)
+    m = warp_mask(depth > 0.55, box)
+    np.testing.assert_array_equal(m[:, 10:], (depth > 0.55)[21:53, 0:22])
+
+
+def test_depth_warp_is_nearest_not_blended():
+    depth = np.zeros((100, 100), np.float32)
+    depth[:, 50:] = 1.0
+    box = CropBox(10.0, 10.0, 80.0, 37)  # non-integer scale
+    d = warp_depth(depth, box)
+    assert set(np.unique(d)) <= {0.0, 1.0}
+
+
+def test_crop_errors(bumpy_mesh, K_vga):
+    with pytest.raises(InputError, match="behind"):
+        crop_box_from_pose(bumpy_mesh, K_vga, make_pose(np.eye(3), [0, 0, -0.5]), 1.1, 128)
+    with pytest.raises(InputError, match="too far or too small"):
+        crop_box_from_pose(bumpy_mesh, K_vga, make_pose(np.eye(3), [0, 0, 500.0]), 1.1, 128)
+
+
+def test_dilate_mask():
+    m = np.zeros((20, 20), bool)
+    m[10, 10] = True
+    assert dilate_mask(m, 2).sum() == 25
+
+
+def _crop_render(mesh, K, T0, stride=1):
+    box = crop_box_from_pose(mesh, K, T0, 1.1, 128)
+    Kc = box.K_crop(K) if stride == 1 else scale_intrinsics(box.K_crop(K), stride)
+    size = 128 // stride
+    return render(mesh, Kc, T0, (size, size)), Kc
+
+
+def test_induced_flow_zero_for_same_pose(bumpy_mesh, K_vga):
+    T0 = make_pose(so3_exp([0.4, 0.2, -0.1]), [0.0, 0.02, 0.55])
+    r, Kc = _crop_render(bumpy_mesh, K_vga, T0)
+    flow = pose_induced_flow(r.xyz_obj, r.mask, Kc, T0, T0)
+    assert np.abs(flow).max() < 1e-9
+
+
+def test_induced_flow_equals_projected_displacement(bumpy_mesh, K_vga):
+    T0 = make_pose(so3_exp([0.4, 0.2, -0.1]), [0.0, 0.02, 0.55])
+    T = make_pose(so3_exp([0.45, 0.15, -0.05]), [0.01, 0.015, 0.57])
+    r, Kc = _crop_render(bumpy_mesh, K_vga, T0)
+    flow = pose_induced_flow(r.xyz_obj, r.mask, Kc, T0, T)
+    v, u = np.nonzero(r.mask)
+    target = project(Kc, se3_act(T, r.xyz_obj[r.mask]))
+    np.testing.assert_allclose(flow[r.mask], target - np.c_[u, v], atol=1e-6)  # start = pixel centre
+    assert np.all(flow[~r.mask] == 0)
+
+
+def test_grid_flow_is_crop_flow_over_stride(bumpy_mesh, K_vga):
+    T0 = make_pose(so3_exp([0.4, 0.2, -0.1]), [0.0, 0.02, 0.55])
+    T = make_pose(so3_exp([0.5, 0.1, -0.1]), [0.005, 0.02, 0.56])
+    g, Kg = _crop_render(bumpy_mesh, K_vga, T0, stride=8)
+    assert g.mask.shape == (16, 16) and g.mask.sum() > 20
+    flow_g = pose_induced_flow(g.xyz_obj, g.mask, Kg, T0, T)
+    box = crop_box_from_pose(bumpy_mesh, K_vga, T0, 1.1, 128)
+    Kc = box.K_crop(K_vga)
+    pts = g.xyz_obj[g.mask]
+    full = project(Kc, se3_act(T, pts)) - project(Kc, se3_act(T0, pts))
+    np.testing.assert_allclose(flow_g[g.mask], full / 8, atol=1e-9)
+    assert scaled_box(box, 8).size == 16
