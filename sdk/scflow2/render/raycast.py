@@ -128,7 +128,7 @@ def _albedo(app: Appearance, mesh: PreparedMesh, face, bary, x_obj, n_obj) -> np
 
 
 def render_scene(
-    items: Sequence[tuple[PreparedMesh, np.ndarray]],
+    items: Sequence[tuple[PreparedMesh, np.ndarray] | tuple[PreparedMesh, np.ndarray, Appearance]],
     K: np.ndarray,
     size: tuple[int, int],
     light: Light = Light(),
@@ -136,13 +136,15 @@ def render_scene(
 ) -> RenderResult:
     """Render several meshes together (nearest hit wins).
 
-    items: sequence of (PreparedMesh, T_cam_obj (4, 4) float64 metres); K: (3, 3);
+    items: sequence of (PreparedMesh, T_cam_obj (4, 4) float64 metres[, Appearance]); the
+    optional Appearance overrides the mesh's own (same BVH, other colours); K: (3, 3);
     size: (H, W) pixels; background: grey level or RGB in [0, 1].
     Raises InputError on a bad K, pose or size (checks cost microseconds).
     """
     K = check_K(K)
     h, w = check_image_size(size)
-    items = [(as_prepared(m), check_pose(T, f"items[{i}] pose")) for i, (m, T) in enumerate(items)]
+    items = [(as_prepared(it[0]), check_pose(it[1], f"items[{i}] pose"), it[2] if len(it) > 2 else None)
+             for i, it in enumerate(items)]
     rays = pixel_rays(K, h, w)
     best_t = np.full((h, w), np.inf)
     face_id = np.full((h, w), -1, np.int32)
@@ -153,7 +155,7 @@ def render_scene(
     rgb[:] = background
     l_cam = np.asarray(light.direction, np.float64)
     l_cam = l_cam / np.linalg.norm(l_cam)
-    for k, (mesh, T_cam_obj) in enumerate(items):
+    for k, (mesh, T_cam_obj, appearance) in enumerate(items):
         u0, u1, v0, v1 = _ray_window(mesh, K, T_cam_obj, h, w)
         if u1 <= u0 or v1 <= v0:
             continue
@@ -167,7 +169,7 @@ def render_scene(
                 a[nearer] for a in (rows, cols, t, face, bary, x_obj, d_obj, n_obj))
         n_obj = np.where((np.einsum("ij,ij->i", n_obj, d_obj) > 0)[:, None], -n_obj, n_obj)
         n_cam = n_obj @ T_cam_obj[:3, :3].T
-        albedo = _albedo(mesh.appearance, mesh, face, bary, x_obj, n_obj)
+        albedo = _albedo(appearance or mesh.appearance, mesh, face, bary, x_obj, n_obj)
         ndotl = np.clip(n_cam @ l_cam, 0, None)
         shade = albedo * (light.ambient + light.diffuse * ndotl)[:, None]
         if light.specular > 0:

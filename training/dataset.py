@@ -1,0 +1,74 @@
+"""Torch Dataset of synthetic training samples (multi-process DataLoader friendly).
+
+Sample i is a pure function of (seed, i): the mesh, the scene and the jitter come from
+np.random.default_rng([seed, i]). The curriculum scales the initial-pose noise with the
+sample index (index = global sample counter of the run), so resuming at step k with
+start index k * batch reproduces the stream exactly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from scflow2.render import PreparedMesh
+
+from .appearance import random_appearance
+from .meshes import ZooEntry, build_mesh
+from .sample import SampleConfig, make_sample
+
+
+@dataclass(frozen=True)
+class Curriculum:
+    """Initial-pose noise scale: start -> 1 linearly over ramp_samples samples."""
+
+    start: float = 0.35
+    ramp_samples: int = 60_000
+
+    def scale(self, index: int) -> float:
+        return float(min(1.0, self.start + (1 - self.start) * index / max(self.ramp_samples, 1)))
+
+
+class SyntheticPoseDataset(Dataset):
+    """entries: meshes to draw from (one split only); length: virtual epoch length."""
+
+    def __init__(self, entries: list[ZooEntry], cfg: SampleConfig = SampleConfig(), seed: int = 0,
+                 length: int = 10_000_000, curriculum: Curriculum | None = Curriculum(), start: int = 0):
+        if not entries:
+            raise ValueError("SyntheticPoseDataset needs at least one mesh entry.")
+        self.entries, self.cfg, self.seed = list(entries), cfg, seed
+        self.length, self.curriculum, self.start = length, curriculum, start
+        self._cache: dict[str, tuple[PreparedMesh, np.ndarray]] = {}
+
+    def __len__(self) -> int:
+        return self.length - self.start
+
+    def _mesh(self, k: int) -> tuple[PreparedMesh, np.ndarray]:
+        e = self.entries[k]
+        if e.name not in self._cache:
+            pm = PreparedMesh(build_mesh(e), name=e.name)
+            pts = np.asarray(pm.trimesh.sample(self.cfg.n_model_points, seed=0)) if _sample_has_seed() else \
+                np.asarray(pm.trimesh.sample(self.cfg.n_model_points))
+            self._cache[e.name] = (pm, pts)
+        return self._cache[e.name]
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        index = self.start + int(i)
+        rng = np.random.default_rng([self.seed, index])
+        cfg = self.cfg if self.curriculum is None else replace(self.cfg, noise_scale=self.curriculum.scale(index))
+        mesh, pts = self._mesh(int(rng.integers(len(self.entries))))
+        other, _ = self._mesh(int(rng.integers(len(self.entries))))
+        distractors = [(other, random_appearance(rng, len(other.vertices)))] if other is not mesh else []
+        sample = make_sample(rng, mesh, pts, cfg, distractors)
+        return {k: torch.from_numpy(np.asarray(v)) for k, v in sample.items()}
+
+
+def _sample_has_seed() -> bool:
+    import inspect
+
+    import trimesh
+
+    return "seed" in inspect.signature(trimesh.Trimesh.sample).parameters

@@ -1,0 +1,199 @@
+"""Synthetic RGB-D 'real' observations: object at its ground-truth pose, background plane,
+occluders and distractors, sensor depth noise and RGB augmentation.
+
+The scene is rendered directly at the crop intrinsics K' (the crop made from the *initial*
+pose), which equals rendering the full frame and warping it with K' K^-1, without the cost.
+Background and occluders have depth, as a real sensor sees them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import trimesh
+
+from scflow2.geometry.se3 import make_pose, random_rotation
+from scflow2.render import Appearance, PreparedMesh, render, render_scene
+
+from .appearance import Texture, background_image, procedural_texture, random_appearance, random_light
+
+_PLANE = PreparedMesh(trimesh.creation.box(extents=(4.0, 4.0, 0.001)), name="plane")
+_OCCLUDER_SHAPES = [
+    trimesh.creation.box(extents=(1.0, 1.0, 1.0)),
+    trimesh.creation.icosphere(subdivisions=2, radius=0.5),
+    trimesh.creation.cylinder(radius=0.5, height=1.0, sections=24),
+    trimesh.creation.capsule(radius=0.3, height=0.6, count=(12, 12)),
+]
+_OCCLUDER_SIZES_M = (0.02, 0.04, 0.08, 0.16)  # prepared once per size: BVHs are reused
+_OCCLUDERS = [PreparedMesh(trimesh.Trimesh(m.vertices * s, m.faces, process=False), name="occluder")
+              for m in _OCCLUDER_SHAPES for s in _OCCLUDER_SIZES_M]
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """Ranges of the scene generator (metres, probabilities)."""
+
+    p_occluder: float = 0.5
+    max_occluders: int = 2
+    p_distractor: float = 0.4
+    p_plane: float = 0.8
+    depth_noise_rel: float = 0.003  # multiplicative sigma
+    depth_noise_abs_m: float = 0.001
+    depth_quant_m: float = 0.001
+    p_holes: float = 0.5
+    edge_dropout: float = 0.5
+    max_occlusion: float = 0.6
+
+
+@dataclass(frozen=True)
+class Observation:
+    """A synthetic crop as a sensor would give it. rgb: (S, S, 3) uint8; depth: (S, S) float32
+    metres (0 = invalid); visible: (S, S) bool GT visible mask of the object; clean_depth:
+    (S, S) float32 noise-free depth of the scene; occlusion: fraction of the object's pixels
+    hidden by occluders."""
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    visible: np.ndarray
+    clean_depth: np.ndarray
+    occlusion: float
+
+
+def _occluder_pose(rng, T_cam_obj: np.ndarray, diameter: float) -> tuple[np.ndarray, float]:
+    """A pose between the camera and the object, offset sideways so that it hides part of it."""
+    t_obj = T_cam_obj[:3, 3]
+    frac = rng.uniform(0.5, 0.85)
+    side = rng.normal(size=2)
+    side = side / np.linalg.norm(side) * diameter * rng.uniform(0.4, 1.0) * frac
+    t = t_obj * frac + np.array([side[0], side[1], 0.0])
+    scale = diameter * rng.uniform(0.3, 0.8) * frac
+    return make_pose(random_rotation(rng), t), scale
+
+
+
+
+def render_observation(
+    rng: np.random.Generator,
+    obj: PreparedMesh,
+    obj_appearance: Appearance,
+    T_cam_obj: np.ndarray,
+    K_crop: np.ndarray,
+    size: int,
+    cfg: SceneConfig = SceneConfig(),
+    distractors: list[tuple[PreparedMesh, Appearance]] = (),
+) -> Observation:
+    """Render the object at its GT pose T_cam_obj with clutter, at K_crop (S x S)."""
+    diameter = obj.diameter
+    items = [(obj, T_cam_obj, obj_appearance)]
+    z_obj = T_cam_obj[2, 3]
+    if rng.uniform() < cfg.p_plane:  # a supporting/background plane behind the object
+        n = rng.normal(size=3) * [0.4, 0.4, 0.0] + [0, 0, 1]
+        R = random_rotation(rng) if rng.uniform() < 0.1 else _align_z(n)
+        plane_app = Appearance(albedo_fn=_plane_albedo(rng))
+        items.append((_PLANE, make_pose(R, [0, 0, z_obj + diameter * rng.uniform(0.3, 2.0)]), plane_app))
+    light = random_light(rng)
+    alone = _object_pixels(obj, T_cam_obj, K_crop, size)
+    n_occ = rng.integers(1, cfg.max_occluders + 1) if rng.uniform() < cfg.p_occluder else 0
+    base = list(items)
+    for _attempt in range(3):  # keep occlusion within ~0-60 %: redraw the clutter otherwise
+        items = list(base)
+        _add_clutter(rng, items, T_cam_obj, diameter, n_occ, distractors, cfg)
+        r = render_scene(items, K_crop, (size, size), light=light, background=0.0)
+        visible = r.instance == 0
+        occlusion = 1.0 - visible.sum() / max(alone, 1)
+        if occlusion <= cfg.max_occlusion:
+            break
+        n_occ = max(n_occ - 1, 0)
+    bg = background_image(rng, size)
+    rgb = np.where(r.mask[..., None], r.rgb, bg)
+    depth = np.where(r.mask, r.depth, 0.0).astype(np.float32)
+    return Observation(augment_rgb(rng, rgb), sensor_depth(rng, depth, r.instance, cfg), visible, depth,
+                       float(occlusion))
+
+
+def _add_clutter(rng, items: list, T_cam_obj: np.ndarray, diameter: float, n_occ: int, distractors, cfg) -> None:
+    """Append occluders (between camera and object) and distractors (beside it) to items."""
+    for _ in range(n_occ):
+        T_occ, s = _occluder_pose(rng, T_cam_obj, diameter)
+        size_idx = int(np.argmin(np.abs(np.log(np.asarray(_OCCLUDER_SIZES_M) / s))))
+        occ = _OCCLUDERS[rng.integers(len(_OCCLUDER_SHAPES)) * len(_OCCLUDER_SIZES_M) + size_idx]
+        items.append((occ, T_occ, random_appearance(rng, len(occ.vertices))))
+    for mesh, app in distractors:
+        if rng.uniform() < cfg.p_distractor:
+            t = T_cam_obj[:3, 3] + np.r_[rng.normal(size=2) * diameter * 0.9, rng.uniform(-0.5, 1.5) * diameter]
+            items.append((mesh, make_pose(random_rotation(rng), t), app))
+
+
+def _object_pixels(obj: PreparedMesh, T: np.ndarray, K: np.ndarray, size: int) -> int:
+    """Number of crop pixels the object would cover unoccluded (cheap grid estimate at 1/4)."""
+    A = np.diag([0.25, 0.25, 1.0])
+    A[:2, 2] = 0.125 - 0.5
+    return int(render(obj, A @ K, T, (size // 4, size // 4)).mask.sum() * 16)
+
+
+def _align_z(n: np.ndarray) -> np.ndarray:
+    """Rotation whose z axis is n (unit)."""
+    z = n / np.linalg.norm(n)
+    x = np.cross([0.0, 1.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    return np.stack([x, np.cross(z, x), z], 1)
+
+
+def _plane_albedo(rng: np.random.Generator):
+    return procedural_texture(list(Texture)[rng.integers(len(Texture))], rng)
+
+
+def sensor_depth(rng: np.random.Generator, depth: np.ndarray, instance: np.ndarray, cfg: SceneConfig) -> np.ndarray:
+    """depth: (S, S) metres -> noisy sensor depth: multiplicative + additive noise,
+    quantisation, dropout at instance/depth edges, random holes."""
+    d = depth.astype(np.float64)
+    valid = d > 0
+    d = d * (1 + rng.normal(0, cfg.depth_noise_rel * rng.uniform(0.3, 1.5), d.shape))
+    d = d + rng.normal(0, cfg.depth_noise_abs_m * rng.uniform(0.3, 1.5), d.shape)
+    d = np.round(d / cfg.depth_quant_m) * cfg.depth_quant_m
+    if rng.uniform() < cfg.edge_dropout:
+        gy, gx = np.gradient(depth.astype(np.float64))
+        inst = instance.astype(np.int32)
+        edge = (np.abs(gx) + np.abs(gy) > 0.01) | (cv2.dilate(inst.astype(np.uint8), np.ones((3, 3), np.uint8)) != inst.astype(np.uint8))
+        edge &= rng.uniform(size=d.shape) < rng.uniform(0.3, 0.9)
+        valid &= ~edge
+    if rng.uniform() < cfg.p_holes:
+        s = d.shape[0]
+        for _ in range(rng.integers(1, 4)):
+            cy, cx = rng.integers(0, s, 2)
+            r = rng.integers(2, max(3, s // 10))
+            yy, xx = np.ogrid[:s, :s]
+            valid &= (yy - cy) ** 2 + (xx - cx) ** 2 > r * r
+        valid &= rng.uniform(size=d.shape) > rng.uniform(0, 0.05)  # salt dropout
+    return np.where(valid & (d > 0), d, 0.0).astype(np.float32)
+
+
+def augment_rgb(rng: np.random.Generator, rgb: np.ndarray) -> np.ndarray:
+    """rgb: (S, S, 3) float in [0, 1] -> uint8 after HSV jitter, Gaussian noise and blur."""
+    img = (np.clip(rgb, 0, 1) * 255).astype(np.uint8)
+    hsv = cv2.cvtColor(img, cv2.COLOR_RGB2HSV).astype(np.float32)
+    hsv[..., 0] = (hsv[..., 0] + rng.uniform(-0.2, 0.2) * 90) % 180
+    hsv[..., 1] *= rng.uniform(0.5, 1.5)
+    hsv[..., 2] *= rng.uniform(0.5, 1.5)
+    img = cv2.cvtColor(np.clip(hsv, 0, 255).astype(np.uint8), cv2.COLOR_HSV2RGB).astype(np.float32)
+    img += rng.normal(0, rng.uniform(0, 0.1) * 255 * 0.3, img.shape)
+    k = int(rng.choice([0, 0, 3, 5]))
+    if k:
+        img = cv2.GaussianBlur(img, (k, k), 0)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def visible_at(points_cam: np.ndarray, K: np.ndarray, visible: np.ndarray) -> np.ndarray:
+    """points_cam: (N, 3) -> (N,) bool whether each projects into a visible-mask pixel."""
+    uv = points_cam @ K.T
+    uv = uv[:, :2] / np.maximum(uv[:, 2:3], 1e-9)
+    ij = np.round(uv).astype(int)
+    s = visible.shape[0]
+    ok = (ij[:, 0] >= 0) & (ij[:, 0] < s) & (ij[:, 1] >= 0) & (ij[:, 1] < s) & (points_cam[:, 2] > 0)
+    out = np.zeros(len(points_cam), bool)
+    out[ok] = visible[ij[ok, 1], ij[ok, 0]]
+    return out
+
+
