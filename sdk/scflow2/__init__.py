@@ -7,8 +7,17 @@ coordinates; rgb (H, W, 3) uint8 RGB; depth (H, W) float32 metres, 0 = invalid.
 
 from .errors import InputError, ModelLoadError, Scflow2Error
 from .render import Appearance, Light, PreparedMesh
+from .refine.refiner import PoseRefiner, RefinerConfig, RefineResult, Status
 
 __version__ = "0.1.0"
 
-__all__ = ["InputError", "ModelLoadError", "Scflow2Error", "Appearance", "Light", "PreparedMesh",
-           "__version__"]
+
+def default_model_dir():
+    """The bundled default model folder (ships inside the package)."""
+    from pathlib import Path
+
+    return Path(__file__).resolve().parent / "models" / "default"
+
+
+__all__ = ["InputError", "ModelLoadError", "Scflow2Error", "Appearance", "Light", "PreparedMesh", "PoseRefiner",
+           "RefinerConfig", "RefineResult", "Status", "default_model_dir", "__version__"]

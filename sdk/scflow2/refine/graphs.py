@@ -1,0 +1,91 @@
+"""Thin typed wrappers around the three ONNX Runtime sessions, each returning a frozen
+dataclass of named outputs. Loading checks files, hashes and the graphs' input/output names
+and static shapes against the manifest, so a mismatch fails at load time, never in refine."""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+
+from ..errors import ModelLoadError
+from .manifest import GRAPH_NAMES, Manifest
+
+
+@dataclass(frozen=True)
+class EncoderOut:
+    corr: tuple[np.ndarray, np.ndarray, np.ndarray]
+    h0: np.ndarray
+    inp: np.ndarray
+
+
+@dataclass(frozen=True)
+class IterationOut:
+    h: np.ndarray
+    ae: np.ndarray
+    field: np.ndarray
+    aux_flow: np.ndarray
+    dx_global: np.ndarray
+
+
+@dataclass(frozen=True)
+class PoseHeadOut:
+    rot6d: np.ndarray
+    dt: np.ndarray
+
+
+def _session(path: Path, spec, providers, threads: int | None, opt_level) -> ort.InferenceSession:
+    if not path.exists():
+        raise ModelLoadError(f"graph file {path} is missing; re-export the model folder.")
+    data = path.read_bytes()
+    if hashlib.sha256(data).hexdigest() != spec.sha256:
+        raise ModelLoadError(f"graph file {path} does not match the manifest's sha256 (truncated or replaced?); re-export.")
+    so = ort.SessionOptions()
+    so.graph_optimization_level = opt_level
+    if threads:
+        so.intra_op_num_threads = threads
+        so.inter_op_num_threads = 1
+    try:
+        sess = ort.InferenceSession(data, so, providers=providers)
+    except Exception as exc:  # onnxruntime raises several types for corrupt graphs
+        raise ModelLoadError(f"onnxruntime cannot load {path}: {exc}") from exc
+    ins = {i.name: i.shape for i in sess.get_inputs()}
+    outs = {o.name: o.shape for o in sess.get_outputs()}
+    for kind, have, want in (("inputs", ins, spec.inputs), ("outputs", outs, spec.outputs)):
+        if set(have) != set(want):
+            raise ModelLoadError(f"{path.name}: graph {kind} {sorted(have)} differ from the manifest's {sorted(want)}.")
+        for name, shape in want.items():
+            static = [d for d in shape[1:]]
+            got = list(have[name][1:])
+            if len(shape) != len(have[name]) or any(isinstance(a, int) and a != b for a, b in zip(static, got)):
+                raise ModelLoadError(f"{path.name}: {name} has shape {have[name]}, the manifest says {shape}.")
+    return sess
+
+
+class Graphs:
+    """The encoder, iteration and pose-head sessions of one model folder."""
+
+    def __init__(self, folder: Path, manifest: Manifest, providers=None, threads: int | None = None,
+                 opt_level=ort.GraphOptimizationLevel.ORT_ENABLE_ALL):
+        available = ort.get_available_providers()
+        providers = list(providers or ["CPUExecutionProvider"])
+        bad = [p for p in providers if p not in available]
+        if bad:
+            raise ModelLoadError(f"execution provider(s) {bad} are not available in this onnxruntime "
+                                 f"(available: {available}); pass providers=['CPUExecutionProvider'].")
+        self.sessions = {g: _session(Path(folder) / manifest.graphs[g].file, manifest.graphs[g], providers, threads, opt_level)
+                         for g in GRAPH_NAMES}
+
+    def encode(self, real_rgb, real_xyz, ren_rgb, ren_xyz) -> EncoderOut:
+        c0, c1, c2, h0, inp = self.sessions["encoder"].run(
+            None, {"real_rgb": real_rgb, "real_xyz": real_xyz, "ren_rgb": ren_rgb, "ren_xyz": ren_xyz})
+        return EncoderOut((c0, c1, c2), h0, inp)
+
+    def iterate(self, feeds: dict[str, np.ndarray]) -> IterationOut:
+        return IterationOut(*self.sessions["iteration"].run(None, feeds))
+
+    def pose_head(self, field: np.ndarray) -> PoseHeadOut:
+        return PoseHeadOut(*self.sessions["pose_head"].run(None, {"field": field}))

@@ -1,0 +1,232 @@
+"""PoseRefiner: the torch-free refine loop (numpy + onnxruntime), ARCHITECTURE section 2.
+
+    refiner = PoseRefiner.from_onnx(scflow2.default_model_dir())
+    result = refiner.refine(rgb, depth, K, mesh, T_cam_obj)
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+import weakref
+from dataclasses import dataclass, field
+from enum import Enum
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from ..errors import InputError
+from ..geometry.camera import scale_intrinsics
+from ..render import Light, PreparedMesh, render
+from ..validate import check_depth, check_in_front, check_K, check_pose, check_rgb
+from .crop import crop_box_from_pose, warp_depth, warp_rgb
+from .graphs import Graphs
+from .induced_flow import pose_induced_flow
+from .inputs import crop_inputs, grid_depth_from_crop
+from .manifest import load_manifest
+from .pose_update import POSE_UPDATE_MODES, compose_pose, relative_field
+
+MAX_ITERATIONS = 32
+
+
+class Status(str, Enum):
+    OK = "ok"  # refined
+    OUT_OF_IMAGE = "out_of_image"  # the crop does not overlap the image: initial pose returned
+    NOT_VISIBLE = "not_visible"  # the mesh renders to no grid cell at the initial pose
+    NO_DEPTH = "no_depth"  # no valid depth inside the crop: refined from RGB only
+
+
+@dataclass(frozen=True)
+class RefinerConfig:
+    """rho: crop side scale; iterations: None = the model's default."""
+
+    rho: float = 1.1
+    iterations: int | None = None
+
+
+@dataclass(frozen=True)
+class RefineResult:
+    """pose: (4, 4) float64 T_cam_obj, metres; poses: the pose after every iteration
+    (poses[0] is the initial pose); score: depth agreement in [0, 1] of the final pose
+    (fraction of visible grid cells whose observed depth is within 1 cm of the model);
+    timings_ms: per stage."""
+
+    pose: np.ndarray
+    initial_pose: np.ndarray
+    poses: list[np.ndarray]
+    status: Status
+    score: float
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class _Prepared:
+    """Everything computed once per object before the loop."""
+
+    P0: np.ndarray
+    inputs: object
+    grid_xyz: np.ndarray
+    grid_mask: np.ndarray
+    grid_ren_depth: np.ndarray
+    grid_real_depth: np.ndarray
+    K_grid: np.ndarray
+    status: Status
+
+
+class PoseRefiner:
+    def __init__(self, folder: Path, graphs: Graphs, manifest, config: RefinerConfig):
+        self.folder, self.graphs, self.manifest, self.config = Path(folder), graphs, manifest, config
+        if manifest.pose_update not in POSE_UPDATE_MODES:
+            from ..errors import ModelLoadError
+
+            raise ModelLoadError(f"manifest pose_update {manifest.pose_update!r} is not one of {POSE_UPDATE_MODES}.")
+        self._meshes: dict[int, tuple[weakref.ref | None, PreparedMesh]] = {}
+        self._lock = threading.Lock()
+
+    @classmethod
+    def from_onnx(cls, folder, providers=None, threads: int | None = None, config: RefinerConfig = RefinerConfig()):
+        """folder: a model folder (manifest.json + three graphs). Raises ModelLoadError."""
+        manifest = load_manifest(Path(folder))
+        return cls(folder, Graphs(Path(folder), manifest, providers, threads), manifest, config)
+
+    # -- inputs -------------------------------------------------------------------------
+    def prepare_mesh(self, mesh, units: str = "m") -> PreparedMesh:
+        """mesh: trimesh.Trimesh | path | PreparedMesh -> PreparedMesh, cached across calls."""
+        if isinstance(mesh, PreparedMesh):
+            return mesh
+        if not isinstance(mesh, (trimesh.Trimesh, str, Path)):
+            raise InputError(f"mesh must be a trimesh.Trimesh, a path or a PreparedMesh, got {type(mesh).__name__}.")
+        key = id(mesh) if isinstance(mesh, trimesh.Trimesh) else hash((str(mesh), units))
+        with self._lock:
+            hit = self._meshes.get(key)
+            if hit is not None and (hit[0] is None or hit[0]() is mesh):
+                return hit[1]
+        pm = PreparedMesh(mesh, units=units)
+        with self._lock:
+            if len(self._meshes) > 64:
+                self._meshes.clear()
+            self._meshes[key] = (weakref.ref(mesh) if isinstance(mesh, trimesh.Trimesh) else None, pm)
+        return pm
+
+    def _prepare(self, rgb, depth, K, mesh: PreparedMesh, P0) -> _Prepared:
+        """Crop from the initial pose, render once at P0, network inputs (section 2, steps 1-3)."""
+        S, stride = self.manifest.crop_size, self.manifest.stride
+        box = crop_box_from_pose(mesh, K, P0, self.config.rho, S)
+        K_crop = box.K_crop(K)
+        K_grid = scale_intrinsics(K_crop, stride)
+        ren = render(mesh, K_crop, P0, (S, S), light=Light(), background=0.5)
+        grid = render(mesh, K_grid, P0, (S // stride, S // stride))
+        status = Status.OK
+        if not box.overlaps(*rgb.shape[:2]):
+            status = Status.OUT_OF_IMAGE
+        elif grid.mask.sum() == 0:
+            status = Status.NOT_VISIBLE
+        inp = crop_inputs(warp_rgb(rgb, box), warp_depth(depth, box), ren.rgb, ren.depth, ren.mask,
+                          K_crop, P0[:3, 3], mesh.diameter / 2)
+        if status is Status.OK and not np.any(inp.real_depth_masked > 0):
+            status = Status.NO_DEPTH
+        return _Prepared(P0, inp, grid.xyz_obj, grid.mask, grid.depth, grid_depth_from_crop(inp.real_depth_masked, stride),
+                         K_grid, status)
+
+    # -- the loop -----------------------------------------------------------------------
+    def refine(self, rgb, depth, K, mesh, pose, *, iterations: int | None = None) -> RefineResult:
+        """rgb: (H, W, 3) uint8 RGB; depth: (H, W) float32 metres, 0 = invalid; K: (3, 3);
+        mesh: trimesh.Trimesh (metres) | path | PreparedMesh; pose: (4, 4) T_cam_obj metres."""
+        return self.refine_many(rgb, depth, K, [mesh], [pose], iterations=iterations)[0]
+
+    def refine_many(self, rgb, depth, K, meshes, poses, *, iterations: int | None = None) -> list[RefineResult]:
+        """Several objects of one frame, batched through the graphs. meshes, poses: sequences
+        of equal length (one mesh and one initial pose per object)."""
+        t = {"start": time.perf_counter()}
+        rgb = check_rgb(rgb)
+        depth = check_depth(depth, rgb.shape[:2])
+        K = check_K(K)
+        if len(meshes) != len(poses) or not len(poses):
+            raise InputError(f"meshes and poses must be non-empty and of equal length, got {len(meshes)} and {len(poses)}.")
+        n_iter = self._iterations(iterations)
+        P0s = [check_pose(p, f"poses[{i}]") for i, p in enumerate(poses)]
+        for i, P in enumerate(P0s):
+            check_in_front(P, f"poses[{i}]")
+        prepared_meshes = [self.prepare_mesh(m) for m in meshes]
+        t["mesh"] = time.perf_counter()
+        preps = [self._prepare(rgb, depth, K, m, P) for m, P in zip(prepared_meshes, P0s)]
+        t["crop_render"] = time.perf_counter()
+        run = [i for i, p in enumerate(preps) if p.status in (Status.OK, Status.NO_DEPTH)]
+        trajectories = {i: [P0s[i]] for i in range(len(preps))}
+        stage = {"encoder": 0.0, "iterations": 0.0, "numpy": 0.0}
+        if run:
+            self._loop([preps[i] for i in run], n_iter, [trajectories[i] for i in run], stage)
+        t["loop"] = time.perf_counter()
+        results = []
+        for i, p in enumerate(preps):
+            traj = trajectories[i]
+            timings = {"mesh_prepare": (t["mesh"] - t["start"]) * 1e3, "crop_render": (t["crop_render"] - t["mesh"]) * 1e3,
+                       **{k: v * 1e3 for k, v in stage.items()}, "total": (t["loop"] - t["start"]) * 1e3}
+            results.append(RefineResult(traj[-1].copy(), P0s[i].copy(), traj, p.status, _grid_score(p, traj[-1]), timings))
+        return results
+
+    def _loop(self, preps: list[_Prepared], n_iter: int, trajectories: list[list[np.ndarray]], stage: dict) -> None:
+        """Encode once, then N x (iteration graph, pose head graph, numpy pose update,
+        numpy pose-induced flow, field reset)."""
+        stack = lambda xs, dt=np.float32: np.ascontiguousarray(np.stack(xs).astype(dt))  # noqa: E731
+        t0 = time.perf_counter()
+        enc = self.graphs.encode(*(stack([getattr(p.inputs, k) for p in preps]) for k in ("real_rgb", "real_xyz", "ren_rgb", "ren_xyz")))
+        stage["encoder"] += time.perf_counter() - t0
+        B, g = len(preps), self.manifest.grid
+        P0 = np.stack([p.P0 for p in preps])
+        P = P0.copy()
+        fixed = {"ren_depth": stack([p.grid_ren_depth[None] for p in preps]),
+                 "real_depth": stack([p.grid_real_depth[None] for p in preps]),
+                 "grid_mask": stack([p.grid_mask[None] for p in preps]), "K_grid": stack([p.K_grid for p in preps]),
+                 "corr0": enc.corr[0], "corr1": enc.corr[1], "corr2": enc.corr[2], "inp": enc.inp}
+        h, ae = enc.h0, np.zeros((B, self.manifest.ae_dim, g, g), np.float32)
+        lookup = np.zeros((B, 2, g, g), np.float32)
+        for _ in range(n_iter):
+            t1 = time.perf_counter()
+            # F_{k-1}: pose-induced flow of the P0-visible surface; T_{k-1} = P_{k-1} P0^-1
+            induced = stack([pose_induced_flow(p.grid_xyz, p.grid_mask, p.K_grid, p.P0, P[b]).transpose(2, 0, 1)
+                             for b, p in enumerate(preps)])
+            if self.manifest.shape_constraint:
+                lookup = induced
+            field_R, field_t = relative_field(P0, P)
+            t2 = time.perf_counter()
+            it = self.graphs.iterate({**fixed, "h": h, "ae": ae, "lookup_flow": lookup, "induced_flow": induced,
+                                      "field_R": field_R.astype(np.float32), "field_t": field_t.astype(np.float32)})
+            head = self.graphs.pose_head(it.field if self.manifest.scene_flow else it.h)
+            t3 = time.perf_counter()
+            h, ae = it.h, it.ae
+            if not self.manifest.shape_constraint:
+                lookup = it.aux_flow
+            # P_k = update(exp(dx) T_{k-1} P0, rot6d, dt)  (mode from the manifest)
+            P = compose_pose(self.manifest.pose_update, P, P0, it.dx_global.astype(np.float64),
+                             head.rot6d.astype(np.float64), head.dt.astype(np.float64))
+            for b in range(B):
+                trajectories[b].append(P[b].copy())
+            t4 = time.perf_counter()
+            stage["numpy"] += (t2 - t1) + (t4 - t3)
+            stage["iterations"] += t3 - t2
+
+    def _iterations(self, iterations: int | None) -> int:
+        n = iterations if iterations is not None else (self.config.iterations or self.manifest.default_iterations)
+        if not isinstance(n, (int, np.integer)) or not 0 <= n <= MAX_ITERATIONS:
+            raise InputError(f"iterations must be an integer in [0, {MAX_ITERATIONS}], got {n!r}.")
+        return int(n)
+
+
+def _grid_score(p: _Prepared, T_cam_obj: np.ndarray, tol_m: float = 0.01) -> float:
+    """Fraction of P0-visible grid points that, moved to T_cam_obj, agree with the observed grid
+    depth at their new cell within tol_m (cells with no observed depth are skipped)."""
+    if p.status not in (Status.OK, Status.NO_DEPTH) or not p.grid_mask.any():
+        return 0.0
+    pts = p.grid_xyz[p.grid_mask] @ T_cam_obj[:3, :3].T + T_cam_obj[:3, 3]
+    uvw = pts @ p.K_grid.T
+    uv = np.round(uvw[:, :2] / np.maximum(uvw[:, 2:3], 1e-9)).astype(int)
+    g = p.grid_mask.shape[0]
+    inside = np.all((uv >= 0) & (uv < g), 1)
+    obs = np.zeros(len(pts))
+    obs[inside] = p.grid_real_depth[uv[inside, 1], uv[inside, 0]]
+    has = obs > 0
+    if not has.any():
+        return 0.0
+    return float(np.mean(np.abs(obs[has] - pts[has, 2]) < tol_m))

@@ -1,0 +1,45 @@
+"""All-pairs correlation pyramid and its lookup (RAFT style, ONNX GridSample friendly).
+
+corr[b, i, y, x] = <f_ren[b, :, cell i], f_real[b, :, y, x]> / sqrt(C), average-pooled 2x per
+level. Lookup: around each rendered cell's position + lookup flow (grid cells), a
+(2r+1)^2 window per level, bilinear, zero padding, align_corners=True (pixel centres at
+integer grid coordinates, matching the runtime convention).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+
+def build_pyramid(f_ren: torch.Tensor, f_real: torch.Tensor, levels: int) -> list[torch.Tensor]:
+    """f_ren, f_real: (B, C, g, g) -> [ (B, g*g, g/2^l, g/2^l) for l < levels ]."""
+    B, C, h, w = f_ren.shape
+    corr = torch.einsum("bci,bcj->bij", f_ren.reshape(B, C, h * w), f_real.reshape(B, C, h * w)) / C**0.5
+    corr = corr.reshape(B * h * w, 1, h, w)
+    out = [corr.reshape(B, h * w, h, w)]
+    for _ in range(1, levels):
+        corr = F.avg_pool2d(corr, 2, 2)
+        out.append(corr.reshape(B, h * w, corr.shape[-2], corr.shape[-1]))
+    return out
+
+
+def lookup(pyramid: list[torch.Tensor], flow: torch.Tensor, radius: int) -> torch.Tensor:
+    """pyramid: levels (B, N, h_l, w_l); flow: (B, 2, g, g) grid cells -> (B, L*(2r+1)^2, g, g)."""
+    B, _, g, _ = flow.shape
+    ys, xs = torch.meshgrid(torch.arange(g, dtype=flow.dtype), torch.arange(g, dtype=flow.dtype), indexing="ij")
+    centre = torch.stack([xs, ys], 0)[None] + flow  # (B, 2, g, g) (x, y)
+    centre = centre.permute(0, 2, 3, 1).reshape(B * g * g, 1, 1, 2)
+    d = torch.arange(-radius, radius + 1, dtype=flow.dtype)
+    dy, dx = torch.meshgrid(d, d, indexing="ij")
+    delta = torch.stack([dx, dy], -1)[None]  # (1, k, k, 2)
+    out = []
+    for lvl, corr in enumerate(pyramid):
+        h, w = corr.shape[-2:]
+        c = corr.reshape(B * g * g, 1, h, w)
+        # grid coordinate at level l of a level-0 position p: (p + 0.5) / 2^l - 0.5
+        pts = (centre + 0.5) / 2**lvl - 0.5 + delta
+        norm = torch.stack([2 * pts[..., 0] / max(w - 1, 1) - 1, 2 * pts[..., 1] / max(h - 1, 1) - 1], -1)
+        s = F.grid_sample(c, norm, mode="bilinear", padding_mode="zeros", align_corners=True)
+        out.append(s.reshape(B, g, g, -1))
+    return torch.cat(out, -1).permute(0, 3, 1, 2)

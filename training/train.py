@@ -1,0 +1,205 @@
+"""Train SCFlow2-Lite: one command starts or resumes a run.
+
+    python -m scflow2_training.train --run runs/default [--minutes 20] [--steps 30000]
+
+Checkpoints (`last.pt` every --ckpt-minutes and on exit, `best.pt` by validation median ADD)
+hold the model, optimiser, schedule step and the data position, so a resumed run continues
+the same sample stream. Metrics go to `metrics.jsonl`, curves to `curves.png`. CUDA is used
+when present; under torchrun each rank draws its own sample stream (DDP).
+`--minutes N` is the time-boxed mode for short GPU bursts: train N minutes from the latest
+checkpoint in --run (or --init), then write the checkpoint and stop.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+from tqdm import tqdm
+
+from .dataset import Curriculum, SyntheticPoseDataset
+from .evaluate import validate
+from .loss import sequence_loss
+from .meshes import MeshFamily, procedural_zoo, split_zoo
+from .model import ModelConfig, PoseUpdateMode, SCFlow2Lite
+from .model.config import DepthResidual
+from .registry import registry_zoo
+from .sample import SampleConfig
+
+VAL_FAMILIES = (MeshFamily.HANDLE,)  # whole family held out: validation shapes are novel
+
+
+def build_zoo(n_procedural: int, seed: int, registry_cache: Path | None):
+    """Train/val split by mesh (plus a held-out family). Registry meshes join when cached."""
+    entries = procedural_zoo(n_procedural, seed)
+    if registry_cache is not None and (registry_cache / "manifest.json").exists():
+        entries += registry_zoo(registry_cache)
+    return split_zoo(entries, val_families=VAL_FAMILIES)
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--run", type=Path, required=True, help="run folder (created or resumed)")
+    p.add_argument("--init", type=Path, help="start from this checkpoint when --run has none")
+    p.add_argument("--steps", type=int, default=30_000, help="total steps of the schedule")
+    p.add_argument("--minutes", type=float, default=None, help="stop after this many minutes")
+    p.add_argument("--batch", type=int, default=8)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--warmup", type=int, default=500)
+    p.add_argument("--iters", type=int, default=4, help="refinement iterations in training (and the test default)")
+    p.add_argument("--pose-update", choices=[m.value for m in PoseUpdateMode], default=PoseUpdateMode.GN_PLUS_CORRECTION.value)
+    p.add_argument("--no-shape-constraint", action="store_true")
+    p.add_argument("--no-scene-flow", action="store_true")
+    p.add_argument("--official-depth-residual", action="store_true")
+    p.add_argument("--zoo", type=int, default=2000, help="procedural meshes")
+    p.add_argument("--registry-cache", type=Path, default=Path("cache/meshes"))
+    p.add_argument("--curriculum-start", type=float, default=0.35)
+    p.add_argument("--curriculum-samples", type=int, default=60_000)
+    p.add_argument("--val-every", type=int, default=500)
+    p.add_argument("--val-samples", type=int, default=64)
+    p.add_argument("--ckpt-minutes", type=float, default=5.0)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
+    return p.parse_args(argv)
+
+
+def model_config(args) -> ModelConfig:
+    return ModelConfig(
+        pose_update=PoseUpdateMode(args.pose_update), shape_constraint=not args.no_shape_constraint,
+        scene_flow=not args.no_scene_flow, train_iters=args.iters, test_iters=args.iters,
+        depth_residual=DepthResidual.OFFICIAL_INVERSE if args.official_depth_residual else DepthResidual.METRIC,
+    )
+
+
+def lr_at(step: int, args) -> float:
+    """Linear warm-up, then cosine to 5 % of the peak."""
+    if step < args.warmup:
+        return args.lr * (step + 1) / args.warmup
+    q = min(1.0, (step - args.warmup) / max(args.steps - args.warmup, 1))
+    return args.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * q)))
+
+
+def save(path: Path, model, opt, step: int, cfg: ModelConfig, args, history: list, best: float) -> None:
+    tmp = path.with_suffix(".tmp")
+    torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "step": step, "config": cfg.to_dict(),
+                "args": {k: str(v) for k, v in vars(args).items()}, "history": history, "best": best}, tmp)
+    os.replace(tmp, path)
+
+
+def plot_curves(history: list, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    train = [h for h in history if h["kind"] == "train"]
+    val = [h for h in history if h["kind"] == "val"]
+    fig, ax = plt.subplots(1, 2, figsize=(11, 4))
+    if train:
+        ax[0].plot([h["step"] for h in train], [h["loss"] for h in train], lw=0.8, label="loss")
+        ax[0].plot([h["step"] for h in train], [10 * h["pose"] for h in train], lw=0.8, label="10 x pose")
+        ax[0].set_yscale("log"), ax[0].set_xlabel("step"), ax[0].legend(), ax[0].set_title("training")
+    if val:
+        s = [h["step"] for h in val]
+        ax[1].plot(s, [h["add_init_mm"] for h in val], "k--", label="initial median ADD")
+        ax[1].plot(s, [h["add_mm"] for h in val], "b-o", ms=3, label="refined median ADD")
+        ax[1].set_xlabel("step"), ax[1].set_ylabel("mm"), ax[1].legend(), ax[1].set_title("validation (novel meshes)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def main(argv=None) -> None:
+    args = parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    rank = int(os.environ.get("RANK", 0))
+    world = int(os.environ.get("WORLD_SIZE", 1))
+    device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu")
+    if world > 1:
+        torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    args.run.mkdir(parents=True, exist_ok=True)
+    last = args.run / "last.pt"
+    ckpt = torch.load(last if last.exists() else args.init, map_location="cpu", weights_only=False) \
+        if (last.exists() or args.init) else None
+    cfg = ModelConfig.from_dict(ckpt["config"]) if ckpt else model_config(args)
+    torch.manual_seed(args.seed)
+    model = SCFlow2Lite(cfg).to(device)
+    opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=1e-4)
+    step, history, best = 0, [], float("inf")
+    if ckpt:
+        model.load_state_dict(ckpt["model"])
+        opt.load_state_dict(ckpt["opt"])
+        step, history, best = ckpt["step"], ckpt["history"], ckpt.get("best", float("inf"))
+        print(f"resumed at step {step} from {last if last.exists() else args.init}")
+    ddp = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
+    train_zoo, val_zoo = build_zoo(args.zoo, args.seed, args.registry_cache)
+    scfg = replace(SampleConfig(), crop_size=cfg.crop_size, stride=cfg.stride)
+    cur = Curriculum(args.curriculum_start, args.curriculum_samples)
+    ds = SyntheticPoseDataset(train_zoo, scfg, seed=args.seed * 1000 + rank, curriculum=cur, start=step * args.batch)
+    loader = DataLoader(ds, batch_size=args.batch, num_workers=args.workers, persistent_workers=args.workers > 0,
+                        prefetch_factor=4 if args.workers else None)
+    print(f"meshes: {len(train_zoo)} train / {len(val_zoo)} val; params {sum(p.numel() for p in model.parameters()):,}; device {device}")
+    stop = {"now": False}
+    signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
+    t_start = t_ckpt = time.time()
+    bar = tqdm(total=args.steps, initial=step, disable=rank != 0, dynamic_ncols=True)
+    it = iter(loader)
+    try:
+        while step < args.steps and not stop["now"]:
+            if args.minutes is not None and time.time() - t_start > args.minutes * 60:
+                break
+            batch = {k: v.to(device, non_blocking=True) for k, v in next(it).items()}
+            for g in opt.param_groups:
+                g["lr"] = lr_at(step, args)
+            out = ddp(batch)
+            loss, logs = sequence_loss(out, batch, cfg.stride)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            gnorm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0))
+            if not math.isfinite(float(loss)):
+                print(f"non-finite loss at step {step}; skipping the update")
+                continue
+            opt.step()
+            step += 1
+            bar.update(1)
+            if step % 20 == 0 and rank == 0:
+                history.append({"kind": "train", "step": step, "loss": float(loss), **logs, "gnorm": gnorm,
+                                "lr": lr_at(step, args), "time": time.time()})
+                bar.set_postfix(loss=f"{float(loss):.3f}", pose=f"{logs['pose']:.4f}")
+                with open(args.run / "metrics.jsonl", "a") as f:
+                    f.write(json.dumps(history[-1]) + "\n")
+            if rank == 0 and step % args.val_every == 0:
+                v = validate(model, val_zoo, scfg, n=args.val_samples, iters=cfg.test_iters, device=device)
+                history.append({"kind": "val", "step": step, **v, "time": time.time()})
+                with open(args.run / "metrics.jsonl", "a") as f:
+                    f.write(json.dumps(history[-1]) + "\n")
+                tqdm.write(f"step {step}: val median ADD {v['add_init_mm']:.1f} -> {v['add_mm']:.1f} mm, "
+                           f"ADD<0.1d {v['recall_init']:.2f} -> {v['recall']:.2f}")
+                if v["add_mm"] < best:
+                    best = v["add_mm"]
+                    save(args.run / "best.pt", model, opt, step, cfg, args, history, best)
+                plot_curves(history, args.run / "curves.png")
+            if rank == 0 and time.time() - t_ckpt > args.ckpt_minutes * 60:
+                save(last, model, opt, step, cfg, args, history, best)
+                t_ckpt = time.time()
+    finally:
+        if rank == 0:
+            save(last, model, opt, step, cfg, args, history, best)
+            plot_curves(history, args.run / "curves.png")
+            print(f"saved {last} at step {step} ({(time.time() - t_start) / 60:.1f} min this session)")
+        bar.close()
+
+
+if __name__ == "__main__":
+    main()
