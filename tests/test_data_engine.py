@@ -233,10 +233,6 @@ def test_occlusion_mostly_within_range(samples) -> None:
     assert (occ > 0.05).sum() >= 3  # occluders do hide parts of the object
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "scene.render_observation puts the background plane on the optical axis at z_obj + (0.3..2) diam "
-    "with a tilted / 10 % random orientation: for off-axis objects it passes in front of the object and "
-    "hides all of it (occlusion 1, no valid flow); the occlusion retry loop keeps the plane"))
 def test_no_sample_hides_the_object_entirely(samples) -> None:
     empty = [i for i, s in enumerate(samples) if s["gt_flow_valid"].sum() == 0]
     assert not empty, f"samples with the object fully hidden (no valid flow): {empty}"
@@ -275,8 +271,6 @@ def test_datasets_are_built_from_one_split() -> None:
         D.SyntheticPoseDataset([])
 
 
-@pytest.mark.xfail(strict=True, reason="SyntheticPoseDataset does not call registry.check_allowed "
-                                       "(only the registry importer does); see tests/test_meshes.py")
 def test_dataset_refuses_excluded_mesh_names(zoo) -> None:
     ycb = replace(zoo[0], name="002_master_chef_can")
     with pytest.raises(ValueError, match="excluded from training"):

@@ -18,6 +18,7 @@ from scflow2.render import PreparedMesh
 
 from .appearance import random_appearance
 from .meshes import ZooEntry, build_mesh
+from .registry import check_allowed
 from .sample import SampleConfig, make_sample
 
 
@@ -39,6 +40,8 @@ class SyntheticPoseDataset(Dataset):
                  length: int = 10_000_000, curriculum: Curriculum | None = Curriculum(), start: int = 0):
         if not entries:
             raise ValueError("SyntheticPoseDataset needs at least one mesh entry.")
+        for e in entries:  # never train on BOP / YCB / LineMOD / T-LESS objects
+            check_allowed(e.name, str(e.source))
         self.entries, self.cfg, self.seed = list(entries), cfg, seed
         self.length, self.curriculum, self.start = length, curriculum, start
         self._cache: dict[str, tuple[PreparedMesh, np.ndarray]] = {}
@@ -49,7 +52,7 @@ class SyntheticPoseDataset(Dataset):
     def _mesh(self, k: int) -> tuple[PreparedMesh, np.ndarray]:
         e = self.entries[k]
         if e.name not in self._cache:
-            pm = PreparedMesh(build_mesh(e), name=e.name)
+            pm = PreparedMesh(build_mesh(e), name=e.name, diameter=e.diameter_m)
             pts = np.asarray(pm.trimesh.sample(self.cfg.n_model_points, seed=0)) if _sample_has_seed() else \
                 np.asarray(pm.trimesh.sample(self.cfg.n_model_points))
             self._cache[e.name] = (pm, pts)

@@ -41,7 +41,6 @@ import torch
 
 from scflow2.geometry.camera import scale_intrinsics
 from scflow2.geometry.se3 import rotation_angle_deg, se3_act
-from scflow2.refine.crop import crop_box_from_pose
 from scflow2.refine.induced_flow import pose_induced_flow
 from scflow2.refine.inputs import DILATE_FRAC, crop_inputs, grid_depth_from_crop
 from scflow2.render import Light, render, render_scene
@@ -49,7 +48,7 @@ from scflow2.render import Light, render, render_scene
 from .appearance import random_appearance
 from .dataset import Curriculum, SyntheticPoseDataset
 from .meshes import procedural_zoo, split_zoo
-from .sample import FLOW_VISIBLE_TOL_M, jitter_pose, random_camera_and_pose
+from .sample import FLOW_VISIBLE_TOL_M, initial_pose_and_crop, random_camera_and_pose
 from .scene import render_observation, visible_at
 
 STAGES = ("mesh+distractor", "camera+jitter+box", "appearance", "render_observation", "reference render",
@@ -87,9 +86,7 @@ def staged_sample(ds: SyntheticPoseDataset, i: int) -> tuple[dict[str, np.ndarra
     # ---- make_sample, step by step
     S, g = cfg.crop_size, cfg.crop_size // cfg.stride
     K, T_gt = random_camera_and_pose(rng, cfg)
-    T0 = jitter_pose(rng, T_gt, cfg)
-    rho = rng.uniform(*cfg.rho_range)
-    box = crop_box_from_pose(mesh, K, T0, rho, S)
+    T0, box, rho = initial_pose_and_crop(rng, mesh, K, T_gt, cfg)
     K_crop = box.K_crop(K)
     K_grid = scale_intrinsics(K_crop, cfg.stride)
     lap("camera+jitter+box")

@@ -2,7 +2,9 @@
 synthetic observation, the reference render at the initial pose, and the ground truth
 (pose update, flow on the 1/8 grid with validity, model points, diameter).
 
-Deterministic from (seed, index). Arrays are numpy float32 (poses float64), channels first.
+Deterministic from the Generator. Arrays are numpy float32 (poses too); images channels
+first, grid maps (g, g[, C]). Initial poses whose GT object centre falls outside the crop are
+redrawn (nothing to see there; mostly off-axis objects with a large z error).
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ import numpy as np
 
 from scflow2.geometry.camera import scale_intrinsics
 from scflow2.geometry.se3 import make_pose, random_rotation, rotation_angle_deg, se3_act, so3_exp
-from scflow2.refine.crop import crop_box_from_pose
+from scflow2.refine.crop import CropBox, crop_box_from_pose
 from scflow2.refine.induced_flow import pose_induced_flow
 from scflow2.refine.inputs import crop_inputs, grid_depth_from_crop
 from scflow2.render import Appearance, Light, PreparedMesh, render, render_scene
@@ -67,6 +69,21 @@ def random_camera_and_pose(rng: np.random.Generator, cfg: SampleConfig) -> tuple
     return K, make_pose(random_rotation(rng), t)
 
 
+def initial_pose_and_crop(rng: np.random.Generator, mesh: PreparedMesh, K: np.ndarray, T_gt: np.ndarray,
+                          cfg: SampleConfig) -> tuple[np.ndarray, CropBox, float]:
+    """Jittered initial pose and the crop made from it; redrawn (up to 10 times) while the GT
+    object centre falls outside the crop. -> (T0, box, rho)."""
+    S = cfg.crop_size
+    rho = rng.uniform(*cfg.rho_range)
+    for _ in range(10):
+        T0 = jitter_pose(rng, T_gt, cfg)
+        box = crop_box_from_pose(mesh, K, T0, rho, S)
+        uvw = box.K_crop(K) @ T_gt[:3, 3]
+        if np.all(np.abs(uvw[:2] / uvw[2] - (S - 1) / 2) < S / 2):
+            break
+    return T0, box, rho
+
+
 def make_sample(
     rng: np.random.Generator,
     mesh: PreparedMesh,
@@ -78,9 +95,7 @@ def make_sample(
     surface samples, object frame, metres. Returns a dict of numpy arrays (see keys)."""
     S, g = cfg.crop_size, cfg.crop_size // cfg.stride
     K, T_gt = random_camera_and_pose(rng, cfg)
-    T0 = jitter_pose(rng, T_gt, cfg)
-    rho = rng.uniform(*cfg.rho_range)
-    box = crop_box_from_pose(mesh, K, T0, rho, S)
+    T0, box, rho = initial_pose_and_crop(rng, mesh, K, T_gt, cfg)
     K_crop = box.K_crop(K)
     K_grid = scale_intrinsics(K_crop, cfg.stride)
     app = random_appearance(rng, len(mesh.vertices), own=mesh.appearance)

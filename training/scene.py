@@ -87,22 +87,25 @@ def render_observation(
     """Render the object at its GT pose T_cam_obj with clutter, at K_crop (S x S)."""
     diameter = obj.diameter
     items = [(obj, T_cam_obj, obj_appearance)]
-    z_obj = T_cam_obj[2, 3]
-    if rng.uniform() < cfg.p_plane:  # a supporting/background plane behind the object
-        n = rng.normal(size=3) * [0.4, 0.4, 0.0] + [0, 0, 1]
-        R = random_rotation(rng) if rng.uniform() < 0.1 else _align_z(n)
-        plane_app = Appearance(albedo_fn=_plane_albedo(rng))
-        items.append((_PLANE, make_pose(R, [0, 0, z_obj + diameter * rng.uniform(0.3, 2.0)]), plane_app))
+    if rng.uniform() < cfg.p_plane:  # a background/support plane, always behind the object
+        view = T_cam_obj[:3, 3] / np.linalg.norm(T_cam_obj[:3, 3])
+        n = view + rng.normal(size=3) * 0.35
+        n /= np.linalg.norm(n)
+        if n @ view < 0.3:
+            n = view
+        # plane through c with normal n: the object's bounding sphere lies entirely in front
+        c = T_cam_obj[:3, 3] + n * (diameter / 2 + diameter * rng.uniform(0.05, 1.5))
+        items.append((_PLANE, make_pose(_align_z(n), c), Appearance(albedo_fn=_plane_albedo(rng))))
     light = random_light(rng)
     alone = _object_pixels(obj, T_cam_obj, K_crop, size)
     n_occ = rng.integers(1, cfg.max_occluders + 1) if rng.uniform() < cfg.p_occluder else 0
     base = list(items)
-    for _attempt in range(3):  # keep occlusion within ~0-60 %: redraw the clutter otherwise
+    for attempt in range(4):  # keep occlusion within ~0-60 %: fewer occluders, then no clutter
         items = list(base)
-        _add_clutter(rng, items, T_cam_obj, diameter, n_occ, distractors, cfg)
+        _add_clutter(rng, items, T_cam_obj, diameter, n_occ, distractors if attempt < 3 else (), cfg)
         r = render_scene(items, K_crop, (size, size), light=light, background=0.0)
         visible = r.instance == 0
-        occlusion = 1.0 - visible.sum() / max(alone, 1)
+        occlusion = float(np.clip(1.0 - visible.sum() / max(alone, 1), 0.0, 1.0))
         if occlusion <= cfg.max_occlusion:
             break
         n_occ = max(n_occ - 1, 0)

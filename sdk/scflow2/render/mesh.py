@@ -59,6 +59,7 @@ class PreparedMesh:
 
     mesh: a `trimesh.Trimesh` in metres, or a path to a mesh file (see `units`).
     units: "m" or "mm"; a path or mesh in millimetres is scaled to metres here.
+    diameter: metres, when already known (skips the convex-hull computation).
     """
 
     def __init__(
@@ -67,6 +68,7 @@ class PreparedMesh:
         appearance: Appearance | None = None,
         units: str = "m",
         name: str | None = None,
+        diameter: float | None = None,
     ):
         if isinstance(mesh, (str, Path)):
             path = Path(mesh)
@@ -104,6 +106,8 @@ class PreparedMesh:
         self.faces = faces
         self.appearance = appearance if appearance is not None else appearance_from_trimesh(mesh)
         self._trimesh = trimesh.Trimesh(vertices, faces, process=False)
+        if diameter is not None:
+            self.__dict__["diameter"] = float(diameter)  # pre-fills the cached_property
 
     @property
     def trimesh(self) -> trimesh.Trimesh:
@@ -151,8 +155,8 @@ class PreparedMesh:
             pts = self._trimesh.convex_hull.vertices
         except Exception:  # degenerate (planar) meshes have no 3-D hull
             pts = self.vertices
-        if len(pts) > 3000:
-            pts = pts[np.random.default_rng(0).choice(len(pts), 3000, replace=False)]
+        if len(pts) > 1500:  # bounded memory/time; the max pair is found to ~0.1 % in practice
+            pts = pts[np.random.default_rng(0).choice(len(pts), 1500, replace=False)]
         d2 = ((pts[:, None, :] - pts[None, :, :]) ** 2).sum(-1)
         return float(np.sqrt(d2.max()))
 

@@ -1,0 +1,41 @@
+"""Pictures a person would rather look at: model contours before/after refinement."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import cv2
+import numpy as np
+
+from .render import PreparedMesh, render
+
+BEFORE_BGR = (0, 0, 255)  # red
+AFTER_BGR = (0, 220, 0)  # green
+GT_BGR = (255, 160, 0)  # blue
+
+
+def contour_mask(mesh: PreparedMesh, K: np.ndarray, T_cam_obj: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """(H, W) bool silhouette of the mesh at T_cam_obj."""
+    return render(mesh, K, T_cam_obj, size).mask
+
+
+def draw_overlay(rgb: np.ndarray, K: np.ndarray, layers: Sequence[tuple[PreparedMesh, np.ndarray, tuple, str]],
+                 title: str | None = None) -> np.ndarray:
+    """rgb: (H, W, 3) uint8 RGB; layers: (mesh, T_cam_obj, BGR colour, label) -> (H, W, 3) uint8
+    BGR image (for cv2.imwrite) with each silhouette's contour drawn and a legend."""
+    img = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+    img = (img * 0.75).astype(np.uint8)
+    legend = {}
+    for mesh, T, colour, label in layers:
+        m = contour_mask(mesh, K, T, rgb.shape[:2]).astype(np.uint8)
+        contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        cv2.drawContours(img, contours, -1, colour, 2, cv2.LINE_AA)
+        legend[label] = colour
+    y = 22
+    if title:
+        cv2.putText(img, title, (10, y), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 1, cv2.LINE_AA)
+        y += 22
+    for label, colour in legend.items():
+        cv2.putText(img, label, (10, y), cv2.FONT_HERSHEY_SIMPLEX, 0.55, colour, 2, cv2.LINE_AA)
+        y += 22
+    return img
