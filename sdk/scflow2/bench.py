@@ -40,3 +40,39 @@ def bench_render(faces: int = 100_000, repeats: int = 30, threads: int = 1) -> d
         "crop_128_ms": _median_ms(lambda: render(pm, K_crop, T, (128, 128)), repeats),
         "full_640x480_ms": _median_ms(lambda: render(pm, K_full, T, (480, 640)), repeats),
     }
+
+
+def bench_refine(model_dir=None, repeats: int = 20, iterations: int = 8) -> dict:
+    """Median end-to-end `refine` on the 640x480 demo frame with the stage breakdown, for
+    several onnxruntime settings, and `refine_many` throughput for 8 objects."""
+    import onnxruntime as ort
+
+    from . import PoseRefiner, default_model_dir
+    from .demo import sample_frame
+    from .refine.graphs import Graphs
+    from .refine.manifest import load_manifest
+
+    folder = model_dir or default_model_dir()
+    f = sample_frame(0)
+    out: dict = {"iterations": iterations, "repeats": repeats, "settings": {}}
+    levels = {"all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL, "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC}
+    for threads in (1, 2):
+        for level_name, level in levels.items():
+            manifest = load_manifest(folder)
+            ref = PoseRefiner(folder, Graphs(folder, manifest, threads=threads, opt_level=level), manifest,
+                              PoseRefiner.from_onnx.__defaults__[-1])
+            ref.refine(f.rgb, f.depth, f.K, f.mesh, f.T_init, iterations=iterations)  # warm-up
+            runs = [ref.refine(f.rgb, f.depth, f.K, f.mesh, f.T_init, iterations=iterations).timings_ms for _ in range(repeats)]
+            med = {k: float(np.median([r[k] for r in runs])) for k in runs[0]}
+            out["settings"][f"threads={threads},opt={level_name}"] = med
+    ref = PoseRefiner.from_onnx(folder)
+    poses = [f.T_init] * 8
+    ref.refine_many(f.rgb, f.depth, f.K, [f.mesh] * 8, poses, iterations=iterations)
+    times = []
+    for _ in range(max(3, repeats // 4)):
+        t0 = time.perf_counter()
+        ref.refine_many(f.rgb, f.depth, f.K, [f.mesh] * 8, poses, iterations=iterations)
+        times.append(time.perf_counter() - t0)
+    out["refine_many_8_ms"] = float(np.median(times) * 1000)
+    out["refine_many_objects_per_s"] = float(8 / np.median(times))
+    return out

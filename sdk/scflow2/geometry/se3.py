@@ -258,3 +258,13 @@ def perturb_pose(
     dR = so3_exp(axis * np.radians(angle_deg))
     R = dR @ T_cam_obj[:3, :3]
     return make_pose(R, T_cam_obj[:3, 3] + shift_m * direction)
+
+
+def nearest_rotation(R: np.ndarray) -> np.ndarray:
+    """R: (..., 3, 3) nearly orthonormal -> (..., 3, 3) the closest rotation (SVD projection).
+
+    For rotations read from text files with limited precision (BOP CSVs)."""
+    U, _, Vt = np.linalg.svd(np.asarray(R, np.float64))
+    D = np.ones(U.shape[:-1])
+    D[..., -1] = np.sign(np.linalg.det(U @ Vt))
+    return (U * D[..., None, :]) @ Vt

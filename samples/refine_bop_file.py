@@ -1,0 +1,28 @@
+"""Refine a BOP results file (any method's output in, refined output out).
+
+    python samples/refine_bop_file.py --dataset ../shared/data/lmo_real_frame \
+        --results ../shared/data/lmo_real_frame/inits/megapose_lmo_scene2_im3.csv --out out/refined.csv
+"""
+
+import argparse
+from pathlib import Path
+
+import scflow2
+from scflow2.refine_bop import refine_bop
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--dataset", required=True)
+    ap.add_argument("--results", required=True)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--model", default=None)
+    args = ap.parse_args()
+    refiner = scflow2.PoseRefiner.from_onnx(args.model or scflow2.default_model_dir())
+    rows = refine_bop(refiner, Path(args.dataset), Path(args.results), Path(args.out),
+                      overlay_dir=Path(args.out).parent / "overlays")
+    print(f"refined {len(rows)} estimates -> {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,117 @@
+"""The CLI (demo, refine, refine-bop) and the samples, over the bundled default model."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+
+import cv2
+import numpy as np
+import pytest
+
+import scflow2
+from scflow2.bop import read_results_csv
+from scflow2.cli import main as cli_main
+from scflow2.demo import sample_frame
+
+from conftest import LMO_DIR, REPO
+
+BLOCK_TORCH = """
+import sys
+class _Block:
+    def find_spec(self, name, path=None, target=None):
+        if name == "torch" or name.startswith("torch."):
+            raise ImportError("torch blocked")
+sys.meta_path.insert(0, _Block())
+"""
+
+
+def _run_cli_without_torch(args: list[str]) -> subprocess.CompletedProcess:
+    code = BLOCK_TORCH + textwrap.dedent(f"""
+        from scflow2.cli import main
+        rc = main({args!r})
+        assert "torch" not in sys.modules
+        sys.exit(rc)
+    """)
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+
+
+def test_default_model_is_bundled():
+    folder = scflow2.default_model_dir()
+    assert (folder / "manifest.json").exists()
+    scflow2.PoseRefiner.from_onnx(folder)
+
+
+def test_demo_without_torch(tmp_path):
+    out = _run_cli_without_torch(["demo", "--out", str(tmp_path)])
+    assert out.returncode == 0, out.stderr
+    result = json.loads((tmp_path / "result.json").read_text())
+    assert result["status"] == "ok" and np.isfinite(np.array(result["refined_pose"])).all()
+    assert cv2.imread(str(tmp_path / "overlay.png")).shape == (480, 640, 3)
+
+
+def test_refine_command_from_files_without_torch(tmp_path):
+    f = sample_frame(1)
+    cv2.imwrite(str(tmp_path / "rgb.png"), cv2.cvtColor(f.rgb, cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(tmp_path / "depth.png"), np.round(f.depth * 1000).astype(np.uint16))
+    (tmp_path / "K.json").write_text(json.dumps(f.K.tolist()))
+    (tmp_path / "pose.json").write_text(json.dumps(f.T_init.tolist()))
+    f.mesh.trimesh.export(tmp_path / "mesh.ply")
+    out = _run_cli_without_torch(["refine", "--rgb", str(tmp_path / "rgb.png"), "--depth", str(tmp_path / "depth.png"),
+                                  "--K", str(tmp_path / "K.json"), "--mesh", str(tmp_path / "mesh.ply"),
+                                  "--pose", str(tmp_path / "pose.json"), "--out", str(tmp_path / "out")])
+    assert out.returncode == 0, out.stderr
+    res = json.loads((tmp_path / "out" / "result.json").read_text())
+    assert res["status"] == "ok" and (tmp_path / "out" / "overlay.png").exists()
+
+
+def test_refine_command_reports_bad_input_cleanly(tmp_path, capsys):
+    f = sample_frame(1)
+    cv2.imwrite(str(tmp_path / "rgb.png"), cv2.cvtColor(f.rgb, cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(tmp_path / "depth.png"), np.round(f.depth * 1000).astype(np.uint16))
+    f.mesh.trimesh.export(tmp_path / "mesh.ply")
+    pose = f.T_init.copy()
+    pose[:3, 3] *= 1000  # millimetres passed as metres
+    rc = cli_main(["refine", "--rgb", str(tmp_path / "rgb.png"), "--depth", str(tmp_path / "depth.png"),
+                   "--K", json.dumps(f.K.tolist()), "--mesh", str(tmp_path / "mesh.ply"),
+                   "--pose", json.dumps(pose.tolist()), "--out", str(tmp_path / "out"), "--depth-scale", "1.0"])
+    assert rc == 1 and "InputError" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(not LMO_DIR.exists(), reason="shared LM-O frame not available")
+def test_refine_bop_on_real_frame(tmp_path):
+    src = LMO_DIR / "inits" / "megapose_lmo_scene2_im3.csv"
+    out_csv = tmp_path / "refined.csv"
+    rc = cli_main(["refine-bop", "--dataset", str(LMO_DIR), "--results", str(src), "--out", str(out_csv),
+                   "--overlays", str(tmp_path / "ov")])
+    assert rc == 0
+    rows_in, rows_out = read_results_csv(src), read_results_csv(out_csv)
+    assert len(rows_out) == len(rows_in)
+    for a, b in zip(rows_in, rows_out):
+        assert (a.scene_id, a.im_id, a.obj_id, a.score) == (b.scene_id, b.im_id, b.obj_id, b.score)
+        assert b.time_s > 0 and np.isfinite(b.T_cam_obj).all()
+        R = b.T_cam_obj[:3, :3]
+        assert np.abs(R.T @ R - np.eye(3)).max() < 1e-6
+    assert (tmp_path / "ov" / "000002_000003.png").exists()
+
+
+SAMPLES = [
+    ("refine_synthetic.py", []),
+    ("refine_many_objects.py", []),
+    ("refine_lmo_frame.py", ["--data", str(LMO_DIR)]),
+    ("refine_bop_file.py", ["--dataset", str(LMO_DIR), "--results", str(LMO_DIR / "inits" / "megapose_lmo_scene2_im3.csv")]),
+]
+
+
+@pytest.mark.parametrize("script, extra", SAMPLES)
+def test_samples_run(tmp_path, script, extra):
+    if "lmo" in script or "bop" in script:
+        if not LMO_DIR.exists():
+            pytest.skip("shared LM-O frame not available")
+    out = tmp_path / ("refined.csv" if script == "refine_bop_file.py" else "out")
+    proc = subprocess.run([sys.executable, str(REPO / "samples" / script), *extra, "--out", str(out)],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert out.exists()
