@@ -46,6 +46,26 @@ def build_zoo(n_procedural: int, seed: int, registry_cache: Path | None):
     return split_zoo(entries, val_families=VAL_FAMILIES)
 
 
+WORKER_CRASH_SKIP = 16  # batches skipped when a worker dies (the prefetch window holds the bad sample)
+
+
+def _worker_init(_worker_id: int) -> None:
+    """One thread per worker for OpenCV and torch (2 workers share 2 cores with the trainer)."""
+    import cv2
+
+    cv2.setNumThreads(1)
+    torch.set_num_threads(1)
+
+
+def make_loader(ds: SyntheticPoseDataset, args, start: int) -> DataLoader:
+    """A DataLoader over ds from sample index `start` (forkserver workers: no fork after the
+    trainer's threads exist)."""
+    ds.start = start
+    kw = {"multiprocessing_context": "forkserver", "persistent_workers": True, "prefetch_factor": 4,
+          "worker_init_fn": _worker_init} if args.workers else {}
+    return DataLoader(ds, batch_size=args.batch, num_workers=args.workers, **kw)
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--run", type=Path, required=True, help="run folder (created or resumed)")
@@ -147,8 +167,8 @@ def main(argv=None) -> None:
     scfg = replace(SampleConfig(), crop_size=cfg.crop_size, stride=cfg.stride)
     cur = Curriculum(args.curriculum_start, args.curriculum_samples)
     ds = SyntheticPoseDataset(train_zoo, scfg, seed=args.seed * 1000 + rank, curriculum=cur, start=step * args.batch)
-    loader = DataLoader(ds, batch_size=args.batch, num_workers=args.workers, persistent_workers=args.workers > 0,
-                        prefetch_factor=4 if args.workers else None)
+    skipped = 0
+    loader = make_loader(ds, args, start=step * args.batch)
     print(f"meshes: {len(train_zoo)} train / {len(val_zoo)} val; params {sum(p.numel() for p in model.parameters()):,}; device {device}")
     stop = {"now": False}
     signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
@@ -159,7 +179,15 @@ def main(argv=None) -> None:
         while step < args.steps and not stop["now"]:
             if args.minutes is not None and time.time() - t_start > args.minutes * 60:
                 break
-            batch = {k: v.to(device, non_blocking=True) for k, v in next(it).items()}
+            try:
+                batch = {k: v.to(device, non_blocking=True) for k, v in next(it).items()}
+            except RuntimeError as exc:  # a data worker died: restart the loader past the bad samples
+                skipped += WORKER_CRASH_SKIP * args.batch
+                tqdm.write(f"data loader failed at step {step} ({exc}); restarting it, skipping {WORKER_CRASH_SKIP} batches")
+                del it, loader
+                loader = make_loader(ds, args, start=step * args.batch + skipped)
+                it = iter(loader)
+                continue
             for g in opt.param_groups:
                 g["lr"] = lr_at(step, args)
             out = ddp(batch)
