@@ -35,6 +35,7 @@ class Status(str, Enum):
     OUT_OF_IMAGE = "out_of_image"  # the crop does not overlap the image: initial pose returned
     NOT_VISIBLE = "not_visible"  # the mesh renders to no grid cell at the initial pose
     NO_DEPTH = "no_depth"  # no valid depth inside the crop: refined from RGB only
+    DIVERGED = "diverged"  # the refined pose was implausible (guard): initial pose returned
 
 
 @dataclass(frozen=True)
@@ -43,6 +44,9 @@ class RefinerConfig:
 
     rho: float = 1.1
     iterations: int | None = None
+    guard: bool = True  # keep the initial pose when the refined one is implausible
+    guard_max_shift_diameters: float = 1.0  # moved further than this x the object diameter
+    guard_max_rotation_deg: float = 90.0
 
 
 @dataclass(frozen=True)
@@ -163,8 +167,21 @@ class PoseRefiner:
             traj = trajectories[i]
             timings = {"mesh_prepare": (t["mesh"] - t["start"]) * 1e3, "crop_render": (t["crop_render"] - t["mesh"]) * 1e3,
                        **{k: v * 1e3 for k, v in stage.items()}, "total": (t["loop"] - t["start"]) * 1e3}
-            results.append(RefineResult(traj[-1].copy(), P0s[i].copy(), traj, p.status, _grid_score(p, traj[-1]), timings))
+            pose, status = self._guard(P0s[i], traj[-1], prepared_meshes[i].diameter, p.status)
+            results.append(RefineResult(pose, P0s[i].copy(), traj, status, _grid_score(p, pose), timings))
         return results
+
+    def _guard(self, P0: np.ndarray, P: np.ndarray, diameter: float, status: Status) -> tuple[np.ndarray, Status]:
+        """Divergence guard: a non-finite pose is never returned; with config.guard, neither is
+        one that moved further than the object's size or rotated implausibly far."""
+        if not np.all(np.isfinite(P)):
+            return P0.copy(), Status.DIVERGED
+        if self.config.guard and status in (Status.OK, Status.NO_DEPTH):
+            shift = np.linalg.norm(P[:3, 3] - P0[:3, 3])
+            angle = np.degrees(np.arccos(np.clip((np.trace(P[:3, :3] @ P0[:3, :3].T) - 1) / 2, -1, 1)))
+            if shift > self.config.guard_max_shift_diameters * diameter or angle > self.config.guard_max_rotation_deg:
+                return P0.copy(), Status.DIVERGED
+        return P.copy(), status
 
     def _loop(self, preps: list[_Prepared], n_iter: int, trajectories: list[list[np.ndarray]], stage: dict) -> None:
         """Encode once, then N x (iteration graph, pose head graph, numpy pose update,

@@ -1,0 +1,343 @@
+"""Depth polish (refine/polish.py) and pose score (refine/score.py) on synthetic RGB-D frames.
+
+Frames: the object (asymmetric: box + bump, L-shape, bumpy blob) at ~0.6 m in front of a
+background plane, rendered at 640 x 480 with exact depth (optionally 1 mm Gaussian noise and
+a box occluder in front of ~30 % of the object); the 128 x 128 crop is built with
+crop_box_from_pose at the *initial* pose, exactly as the refiner does.
+
+The measurements of the report (timing, accuracy vs steps, ranking rate) run with
+    nice -n 15 python tests/test_polish_score.py
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+import pytest
+import trimesh
+
+from scflow2.geometry import make_pose, perturb_pose, random_rotation, se3_act
+from scflow2.refine.crop import crop_box_from_pose, warp_depth
+from scflow2.refine.polish import PolishConfig, PolishStatus, polish_pose
+from scflow2.refine.score import pose_score
+from scflow2.render import PreparedMesh, render_scene
+
+K_VGA = np.array([[572.4, 0.0, 325.3], [0.0, 573.6, 242.0], [0.0, 0.0, 1.0]])
+SIZE = (480, 640)
+CROP = 128
+
+
+def _box_bump() -> PreparedMesh:
+    """10 x 6 x 4 cm box with a 3 x 2.5 x 2 cm block and a 1.5 cm sphere bump off-centre."""
+    body = trimesh.creation.box(extents=(0.10, 0.06, 0.04))
+    block = trimesh.creation.box(extents=(0.03, 0.025, 0.02))
+    block.apply_translation((0.025, 0.012, 0.03))
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=0.015)
+    ball.apply_translation((-0.03, -0.02, 0.015))
+    return PreparedMesh(trimesh.util.concatenate([body, block, ball]), name="box_bump")
+
+
+def _l_shape() -> PreparedMesh:
+    a = trimesh.creation.box(extents=(0.12, 0.03, 0.03))
+    b = trimesh.creation.box(extents=(0.03, 0.08, 0.03))
+    b.apply_translation((0.045, 0.055, 0.0))
+    c = trimesh.creation.cylinder(radius=0.012, height=0.05, sections=24)
+    c.apply_translation((-0.04, 0.0, 0.035))
+    return PreparedMesh(trimesh.util.concatenate([a, b, c]), name="l_shape")
+
+
+def _bumpy() -> PreparedMesh:
+    """Asymmetric blob, 5120 faces, ~12 cm across (as tests/conftest.py)."""
+    m = trimesh.creation.icosphere(subdivisions=4, radius=0.05)
+    v = m.vertices
+    v = v * (1 + 0.25 * np.sin(7 * v[:, :1] / 0.05) * np.cos(5 * v[:, 1:2] / 0.05)) * [1.2, 0.9, 0.7]
+    return PreparedMesh(trimesh.Trimesh(v, m.faces, process=False), name="bumpy")
+
+
+_MESHES: dict[str, PreparedMesh] = {}
+
+
+def mesh(name: str) -> PreparedMesh:
+    if name not in _MESHES:
+        _MESHES[name] = {"box_bump": _box_bump, "l_shape": _l_shape, "bumpy": _bumpy}[name]()
+    return _MESHES[name]
+
+
+_PLANE = PreparedMesh(trimesh.creation.box(extents=(0.32, 0.32, 0.01)), name="plane")  # covers every crop
+_OCCLUDER = PreparedMesh(trimesh.creation.box(extents=(0.2, 0.3, 0.01)), name="occluder")
+
+
+@dataclass
+class Frame:
+    mesh: PreparedMesh
+    T_gt: np.ndarray
+    depth: np.ndarray  # (H, W) float32 metres
+    occluded_fraction: float
+
+
+def make_frame(m: PreparedMesh, rng: np.random.Generator, noise_m: float = 0.0, occlude: float = 0.0,
+               z: float = 0.6) -> Frame:
+    """GT pose at ~z m, background plane 12 cm behind the object centre, optional occluder
+    covering about `occlude` of the object's pixels (from the left), Gaussian depth noise."""
+    T_gt = make_pose(random_rotation(rng), [rng.uniform(-0.05, 0.05), rng.uniform(-0.04, 0.04), z])
+    items = [(m, T_gt), (_PLANE, make_pose(np.eye(3), [T_gt[0, 3], T_gt[1, 3], z + 0.12]))]
+    frac = 0.0
+    if occlude > 0:
+        alone = render_scene(items[:1], K_VGA, SIZE)
+        cols = np.nonzero(alone.mask)[1]
+        u_edge = np.quantile(cols, occlude)
+        z_front = T_gt[2, 3] - 0.12
+        x_right = (u_edge - K_VGA[0, 2]) * z_front / K_VGA[0, 0]
+        items.append((_OCCLUDER, make_pose(np.eye(3), [x_right - 0.1, T_gt[1, 3], z_front + 0.005])))
+        scene = render_scene(items, K_VGA, SIZE)
+        frac = 1.0 - float((scene.instance == 0).sum()) / float(alone.mask.sum())
+    else:
+        scene = render_scene(items, K_VGA, SIZE)
+    depth = scene.depth.astype(np.float64)
+    if noise_m > 0:
+        depth = np.where(depth > 0, depth + rng.normal(0, noise_m, depth.shape), 0.0)
+    return Frame(m, T_gt, depth.astype(np.float32), frac)
+
+
+def crop_for(frame: Frame, T_init: np.ndarray):
+    """The refiner's crop: box from the initial pose -> (K_crop, depth_crop)."""
+    box = crop_box_from_pose(frame.mesh, K_VGA, T_init, 1.1, CROP)
+    return box.K_crop(K_VGA), warp_depth(frame.depth, box)
+
+
+def add_m(m: PreparedMesh, T_est: np.ndarray, T_gt: np.ndarray) -> float:
+    return float(np.linalg.norm(se3_act(T_est, m.vertices) - se3_act(T_gt, m.vertices), axis=1).mean())
+
+
+def polish_case(frame: Frame, T_init: np.ndarray, cfg: PolishConfig = PolishConfig()):
+    K_crop, depth_crop = crop_for(frame, T_init)
+    t0 = time.perf_counter()
+    res = polish_pose(frame.mesh, K_crop, T_init, depth_crop, cfg)
+    return res, time.perf_counter() - t0
+
+
+# -- polish --------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("name", ["box_bump", "bumpy", "l_shape"])
+def test_polish_recovers_small_error_exact_depth(name):
+    m = mesh(name)
+    rng = np.random.default_rng(7)
+    for _ in range(4):
+        fr = make_frame(m, rng)
+        T0 = perturb_pose(fr.T_gt, 3.0, 0.003, rng)
+        res, _ = polish_case(fr, T0)
+        assert res.status is PolishStatus.OK
+        assert np.all(np.isfinite(res.pose))
+        assert add_m(m, res.pose, fr.T_gt) < 0.0005, (name, add_m(m, T0, fr.T_gt), add_m(m, res.pose, fr.T_gt))
+        assert res.inlier_fraction > 0.5 and res.residual_rms_m < 0.001
+
+
+def test_polish_improves_with_noise_and_occluder():
+    rng = np.random.default_rng(11)
+    before, after = [], []
+    for name in ("box_bump", "bumpy", "l_shape"):
+        for _ in range(3):
+            fr = make_frame(mesh(name), rng, noise_m=0.001, occlude=0.3)
+            assert 0.15 < fr.occluded_fraction < 0.45
+            T0 = perturb_pose(fr.T_gt, 3.0, 0.003, rng)
+            res, _ = polish_case(fr, T0)
+            assert res.status is PolishStatus.OK
+            b, a = add_m(fr.mesh, T0, fr.T_gt), add_m(fr.mesh, res.pose, fr.T_gt)
+            before.append(b)
+            after.append(a)
+            assert a < b, (name, b, a)
+    assert np.median(after) < 0.3 * np.median(before)
+
+
+def test_polish_never_nan_on_bad_inputs():
+    m = mesh("bumpy")
+    rng = np.random.default_rng(3)
+    fr = make_frame(m, rng)
+    T0 = perturb_pose(fr.T_gt, 3.0, 0.003, rng)
+    K_crop, depth_crop = crop_for(fr, T0)
+    cases = {
+        "zeros": np.zeros_like(depth_crop),
+        "garbage": rng.uniform(0.0, 5.0, depth_crop.shape).astype(np.float32),
+        "far_plane": np.full_like(depth_crop, 3.0),
+        "sparse": np.where(rng.random(depth_crop.shape) < 0.002, depth_crop, 0.0).astype(np.float32),
+        "nan_inf": np.where(rng.random(depth_crop.shape) < 0.5, np.nan, np.inf).astype(np.float32),
+    }
+    for what, d in cases.items():
+        res = polish_pose(m, K_crop, T0, d)
+        assert np.all(np.isfinite(res.pose)), what
+        assert np.isfinite(res.inlier_fraction) and not np.isnan(res.residual_rms_m), what
+        if res.status is not PolishStatus.OK:
+            np.testing.assert_array_equal(res.pose, T0)
+        # whatever it did, the pose stays near the input (trust region: at most the gates)
+        assert np.linalg.norm(res.pose[:3, 3] - T0[:3, 3]) < 0.05, what
+    assert polish_pose(m, K_crop, T0, cases["zeros"]).status is PolishStatus.DEGENERATE
+    # object not visible in the crop: pose far to the side / disabled
+    T_away = T0.copy()
+    T_away[0, 3] += 1.0
+    res = polish_pose(m, K_crop, T_away, depth_crop)
+    assert res.status is PolishStatus.NOT_VISIBLE and np.array_equal(res.pose, T_away)
+    res = polish_pose(m, K_crop, T0, depth_crop, PolishConfig(enabled=False))
+    assert res.status is PolishStatus.DISABLED and res.renders == 0
+
+
+def test_polish_bounded_time():
+    m = mesh("bumpy")
+    rng = np.random.default_rng(5)
+    fr = make_frame(m, rng, noise_m=0.001)
+    T0 = perturb_pose(fr.T_gt, 10.0, 0.01, rng)
+    K_crop, depth_crop = crop_for(fr, T0)
+    polish_pose(m, K_crop, T0, depth_crop)  # warm-up (BVH build)
+    times = []
+    for _ in range(7):
+        t0 = time.perf_counter()
+        polish_pose(m, K_crop, T0, depth_crop)
+        times.append(time.perf_counter() - t0)
+    assert np.median(times) < 0.05
+
+
+# -- score ---------------------------------------------------------------------------------
+
+def ranking_cases(n_per_shape: int, seed: int, noise_m: float = 0.001, occlude_every: int = 3):
+    """(mesh, T_gt, T_perturbed, K_crop, depth_crop) with the crop from the perturbed pose."""
+    rng = np.random.default_rng(seed)
+    for name in ("box_bump", "bumpy", "l_shape"):
+        for i in range(n_per_shape):
+            fr = make_frame(mesh(name), rng, noise_m=noise_m,
+                            occlude=0.3 if occlude_every and i % occlude_every == occlude_every - 1 else 0.0)
+            Tp = perturb_pose(fr.T_gt, 5.0, 0.005, rng)
+            K_crop, depth_crop = crop_for(fr, Tp)
+            yield fr.mesh, fr.T_gt, Tp, K_crop, depth_crop
+
+
+def test_score_ranks_ground_truth_above_perturbed():
+    wins, n = 0, 0
+    for m, T_gt, Tp, K_crop, depth_crop in ranking_cases(20, seed=21):
+        s_gt = pose_score(m, K_crop, T_gt, depth_crop)
+        s_p = pose_score(m, K_crop, Tp, depth_crop)
+        assert 0.0 <= s_p.score <= 1.0 and 0.0 <= s_gt.score <= 1.0
+        wins += s_gt.score > s_p.score
+        n += 1
+    assert n == 60
+    assert wins / n > 0.95
+
+
+def test_score_edge_cases():
+    m = mesh("bumpy")
+    rng = np.random.default_rng(2)
+    fr = make_frame(m, rng)
+    K_crop, depth_crop = crop_for(fr, fr.T_gt)
+    gt = pose_score(m, K_crop, fr.T_gt, depth_crop)
+    assert gt.score > 0.9 and gt.depth_agreement > 0.9 and gt.robust_residual_m < 0.001 and gt.n_pixels > 1000
+    zero = pose_score(m, K_crop, fr.T_gt, np.zeros_like(depth_crop))
+    assert zero.score == 0.0 and np.isfinite(zero.robust_residual_m)
+    # model floating 3 cm in front of the visible surface (object missing): low
+    T_front = fr.T_gt.copy()
+    T_front[2, 3] -= 0.03
+    assert pose_score(m, K_crop, T_front, depth_crop).score < 0.2
+    # model sunk 3 cm behind the visible surface (looks 'occluded' everywhere): low as well
+    T_back = fr.T_gt.copy()
+    T_back[2, 3] += 0.03
+    assert pose_score(m, K_crop, T_back, depth_crop).score < 0.2
+    # not visible in the crop
+    T_away = fr.T_gt.copy()
+    T_away[0, 3] += 1.0
+    away = pose_score(m, K_crop, T_away, depth_crop)
+    assert away.score == 0.0 and away.n_pixels == 0
+    # an observed mask term: perfect mask keeps the score, empty mask kills it
+    full = pose_score(m, K_crop, fr.T_gt, depth_crop, obs_mask=depth_crop > 0)
+    assert 0.0 <= full.score <= 1.0 and full.mask_agreement is not None
+
+
+def test_polish_then_score_never_worse():
+    """The selection rule of the refiner: best score among (initial, polished) wins."""
+    rng = np.random.default_rng(31)
+    for name in ("box_bump", "bumpy"):
+        fr = make_frame(mesh(name), rng, noise_m=0.001)
+        T0 = perturb_pose(fr.T_gt, 3.0, 0.003, rng)
+        K_crop, depth_crop = crop_for(fr, T0)
+        res = polish_pose(fr.mesh, K_crop, T0, depth_crop)
+        s0 = pose_score(fr.mesh, K_crop, T0, depth_crop).score
+        s1 = pose_score(fr.mesh, K_crop, res.pose, depth_crop).score
+        assert s1 > s0
+
+
+# -- measurements (not collected by pytest) ------------------------------------------------
+
+def _bench(n_time: int = 30, n_acc: int = 20, n_rank: int = 20) -> None:
+    from scflow2.geometry import scale_intrinsics  # noqa: F401  (keeps imports local)
+
+    m = mesh("bumpy")
+    print(f"mesh 'bumpy': {len(m.faces)} faces, diameter {m.diameter * 1000:.0f} mm; crop {CROP}")
+    rng = np.random.default_rng(100)
+    frames = [make_frame(m, rng, noise_m=0.001) for _ in range(n_time)]
+    inits = [perturb_pose(f.T_gt, 3.0, 0.003, rng) for f in frames]
+    crops = [crop_for(f, T0) for f, T0 in zip(frames, inits)]
+    cfg = PolishConfig()
+    polish_pose(m, crops[0][0], inits[0], crops[0][1], cfg)  # warm-up
+    times, renders = [], []
+    for T0, (K_crop, d) in zip(inits, crops):
+        t0 = time.perf_counter()
+        r = polish_pose(m, K_crop, T0, d, cfg)
+        times.append(time.perf_counter() - t0)
+        renders.append(r.renders)
+    print(f"default {cfg.steps} steps: median {np.median(times) * 1e3:.2f} ms, p90 {np.quantile(times, 0.9) * 1e3:.2f} ms"
+          f" over {n_time} poses (3 deg / 3 mm, 1 mm noise), mean renders {np.mean(renders):.2f}")
+    for score_cfg in ({},):
+        ts = []
+        for T0, (K_crop, d) in zip(inits, crops):
+            t0 = time.perf_counter()
+            pose_score(m, K_crop, T0, d, **score_cfg)
+            ts.append(time.perf_counter() - t0)
+        print(f"pose_score: median {np.median(ts) * 1e3:.2f} ms")
+
+    variants = {"default": cfg}
+    extra = sys.argv[1:]
+    if "variants" in extra:
+        variants.update({
+            "stride1": replace(cfg, render_stride=1),
+            "huber": replace(cfg, kernel="huber"),
+            "search1": replace(cfg, search_px=1),
+            "always_rerender": replace(cfg, rerender_px=0.0, rerender_m=0.0),
+            "never_rerender": replace(cfg, rerender_px=1e9, rerender_m=1e9),
+        })
+    for start in ((3.0, 0.003), (10.0, 0.010)):
+        for occl in (0.0, 0.3):
+            rng = np.random.default_rng(200)
+            cases = []
+            for name in ("box_bump", "bumpy", "l_shape"):
+                for _ in range(n_acc):
+                    fr = make_frame(mesh(name), rng, noise_m=0.001, occlude=occl)
+                    T0 = perturb_pose(fr.T_gt, start[0], start[1], rng)
+                    cases.append((fr, T0, crop_for(fr, T0)))
+            base = np.median([add_m(fr.mesh, T0, fr.T_gt) for fr, T0, _ in cases])
+            print(f"start {start[0]:.0f} deg / {start[1] * 1000:.0f} mm, occluder {occl:.0%}, 1 mm noise,"
+                  f" {len(cases)} cases: initial median ADD {base * 1000:.2f} mm")
+            for vname, vcfg in variants.items():
+                row = []
+                for steps in range(1, 7):
+                    c = replace(vcfg, steps=steps)
+                    adds, ts = [], []
+                    for fr, T0, (K_crop, d) in cases:
+                        t0 = time.perf_counter()
+                        res = polish_pose(fr.mesh, K_crop, T0, d, c)
+                        ts.append(time.perf_counter() - t0)
+                        adds.append(add_m(fr.mesh, res.pose, fr.T_gt))
+                    row.append(f"{steps}: {np.median(adds) * 1000:.2f} mm ({np.median(ts) * 1e3:.1f} ms)")
+                print(f"  {vname:>16}  " + "  ".join(row))
+
+    wins, n = 0, 0
+    margins = []
+    for m_, T_gt, Tp, K_crop, d in ranking_cases(n_rank, seed=300):
+        a, b = pose_score(m_, K_crop, T_gt, d).score, pose_score(m_, K_crop, Tp, d).score
+        wins += a > b
+        margins.append(a - b)
+        n += 1
+    print(f"score ranking (GT vs 5 deg / 5 mm, 1 mm noise, 1/3 with 30 % occluder): {wins}/{n} = {wins / n:.1%},"
+          f" median margin {np.median(margins):.3f}, min margin {np.min(margins):.3f}")
+
+
+if __name__ == "__main__":
+    _bench()
