@@ -99,6 +99,26 @@ def _cmd_bench_refine(args) -> int:
     return 0
 
 
+def _bench_module():
+    """The noise-sweep / BOP benchmarks need the training extras (synthetic scenes, Open3D ICP)."""
+    try:
+        from scflow2_training import bench_noise
+    except ImportError as exc:
+        raise SystemExit(f"scflow2 bench noise-sweep/bop need the training extras: pip install torch==2.13.0 "
+                         f"'scflow2[train]' (and open3d for the ICP rows): {exc}") from exc
+    return bench_noise
+
+
+def _cmd_bench_noise(args, rest: list[str]) -> int:
+    _bench_module().main(rest, prog="scflow2 bench noise-sweep")
+    return 0
+
+
+def _cmd_bench_bop(args, rest: list[str]) -> int:
+    _bench_module().main_bop(rest, prog="scflow2 bench bop")
+    return 0
+
+
 def _model_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", help="model folder (default: the bundled model)")
     p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
@@ -144,12 +164,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--iterations", type=int, default=8)
     p.set_defaults(func=_cmd_bench_refine)
+    p = bench.add_parser("noise-sweep", add_help=False, help="the paper's noise-level table vs ICP (see --help)")
+    p.set_defaults(func=_cmd_bench_noise, passthrough=True)
+    p = bench.add_parser("bop", add_help=False, help="evaluate a BOP results file before/after refinement")
+    p.set_defaults(func=_cmd_bench_bop, passthrough=True)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, rest = parser.parse_known_args(argv)
+    if rest and not getattr(args, "passthrough", False):
+        parser.error(f"unrecognized arguments: {' '.join(rest)}")
     if args.version:
         from . import __version__
 
@@ -159,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
-        return args.func(args)
+        return args.func(args, rest) if getattr(args, "passthrough", False) else args.func(args)
     except Scflow2Error as exc:  # a clear message, not a traceback
         print(f"scflow2 {args.command}: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
