@@ -6,7 +6,8 @@ a box occluder in front of ~30 % of the object); the 128 x 128 crop is built wit
 crop_box_from_pose at the *initial* pose, exactly as the refiner does.
 
 The measurements of the report (timing, accuracy vs steps, ranking rate) run with
-    nice -n 15 python tests/test_polish_score.py
+    nice -n 15 python tests/test_polish_score.py            # default config, ~1 min
+    nice -n 15 python tests/test_polish_score.py variants   # + the alternatives, ~4 min
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from scflow2.geometry import make_pose, perturb_pose, random_rotation, se3_act
 from scflow2.refine.crop import crop_box_from_pose, warp_depth
 from scflow2.refine.polish import PolishConfig, PolishStatus, polish_pose
 from scflow2.refine.score import pose_score
-from scflow2.render import PreparedMesh, render_scene
+from scflow2.render import PreparedMesh, render, render_scene
 
 K_VGA = np.array([[572.4, 0.0, 325.3], [0.0, 573.6, 242.0], [0.0, 0.0, 1.0]])
 SIZE = (480, 640)
@@ -132,7 +133,7 @@ def test_polish_recovers_small_error_exact_depth(name):
         assert res.status is PolishStatus.OK
         assert np.all(np.isfinite(res.pose))
         assert add_m(m, res.pose, fr.T_gt) < 0.0005, (name, add_m(m, T0, fr.T_gt), add_m(m, res.pose, fr.T_gt))
-        assert res.inlier_fraction > 0.5 and res.residual_rms_m < 0.001
+        assert res.inlier_fraction > 0.5 and res.residual_rms_m < 0.001 and res.weak_dofs == 0
 
 
 def test_polish_improves_with_noise_and_occluder():
@@ -150,6 +151,38 @@ def test_polish_improves_with_noise_and_occluder():
             after.append(a)
             assert a < b, (name, b, a)
     assert np.median(after) < 0.3 * np.median(before)
+
+
+def test_polish_degenerate_directions_stay_put():
+    """A sphere (fine enough that facets carry almost no rotation signal): rotation is
+    unobservable; the solve recovers the translation and leaves the rotation alone instead of
+    fitting noise (it drifted 3-8 deg before the weak directions were frozen)."""
+    from scflow2.geometry import rotation_angle_deg
+
+    m = PreparedMesh(trimesh.creation.icosphere(subdivisions=4, radius=0.05), name="sphere")
+    rng = np.random.default_rng(4)
+    for _ in range(3):
+        fr = make_frame(m, rng, noise_m=0.001)
+        T0 = perturb_pose(fr.T_gt, 3.0, 0.003, rng)
+        res, _ = polish_case(fr, T0)
+        assert res.status is PolishStatus.OK
+        assert np.linalg.norm(res.pose[:3, 3] - fr.T_gt[:3, 3]) < 0.0005
+        assert rotation_angle_deg(res.pose[:3, :3] @ T0[:3, :3].T) < 0.5
+        assert res.weak_dofs == 3
+
+
+def test_polish_in_the_crop_of_the_initial_pose():
+    """The refiner's usage: the crop (K_crop, depth_crop) comes from the initial pose P0; the
+    network's pose P_net, which differs from P0, is polished in that same crop."""
+    rng = np.random.default_rng(17)
+    for name in ("box_bump", "bumpy"):
+        fr = make_frame(mesh(name), rng, noise_m=0.001)
+        P0 = perturb_pose(fr.T_gt, 10.0, 0.01, rng)
+        P_net = perturb_pose(fr.T_gt, 2.0, 0.002, rng)
+        K_crop, depth_crop = crop_for(fr, P0)
+        res = polish_pose(fr.mesh, K_crop, P_net, depth_crop)
+        assert res.status is PolishStatus.OK
+        assert add_m(fr.mesh, res.pose, fr.T_gt) < 0.5 * add_m(fr.mesh, P_net, fr.T_gt)
 
 
 def test_polish_never_nan_on_bad_inputs():
@@ -173,7 +206,8 @@ def test_polish_never_nan_on_bad_inputs():
             np.testing.assert_array_equal(res.pose, T0)
         # whatever it did, the pose stays near the input (trust region: at most the gates)
         assert np.linalg.norm(res.pose[:3, 3] - T0[:3, 3]) < 0.05, what
-    assert polish_pose(m, K_crop, T0, cases["zeros"]).status is PolishStatus.DEGENERATE
+    assert polish_pose(m, K_crop, T0, cases["zeros"]).status is PolishStatus.NO_DEPTH
+    assert polish_pose(m, K_crop, T0, cases["sparse"]).status is PolishStatus.DEGENERATE
     # object not visible in the crop: pose far to the side / disabled
     T_away = T0.copy()
     T_away[0, 3] += 1.0
@@ -181,6 +215,20 @@ def test_polish_never_nan_on_bad_inputs():
     assert res.status is PolishStatus.NOT_VISIBLE and np.array_equal(res.pose, T_away)
     res = polish_pose(m, K_crop, T0, depth_crop, PolishConfig(enabled=False))
     assert res.status is PolishStatus.DISABLED and res.renders == 0
+
+
+def test_polish_refuses_mostly_occluded_and_diverging():
+    rng = np.random.default_rng(8)
+    fr = make_frame(mesh("box_bump"), rng, noise_m=0.001, occlude=0.9)
+    assert fr.occluded_fraction > 0.8
+    T0 = perturb_pose(fr.T_gt, 3.0, 0.003, rng)
+    K_crop, depth_crop = crop_for(fr, T0)
+    res = polish_pose(fr.mesh, K_crop, T0, depth_crop)
+    assert res.status is PolishStatus.DEGENERATE and np.array_equal(res.pose, T0)
+    fr = make_frame(mesh("box_bump"), rng, noise_m=0.001)
+    K_crop, depth_crop = crop_for(fr, T0 := perturb_pose(fr.T_gt, 3.0, 0.003, rng))
+    res = polish_pose(fr.mesh, K_crop, T0, depth_crop, PolishConfig(max_motion_m=1e-4, max_motion_frac=0.0))
+    assert res.status is PolishStatus.DIVERGED and np.array_equal(res.pose, T0)
 
 
 def test_polish_bounded_time():
@@ -200,14 +248,15 @@ def test_polish_bounded_time():
 
 # -- score ---------------------------------------------------------------------------------
 
-def ranking_cases(n_per_shape: int, seed: int, noise_m: float = 0.001, occlude_every: int = 3):
+def ranking_cases(n_per_shape: int, seed: int, noise_m: float = 0.001, occlude_every: int = 3,
+                  angle_deg: float = 5.0, shift_m: float = 0.005):
     """(mesh, T_gt, T_perturbed, K_crop, depth_crop) with the crop from the perturbed pose."""
     rng = np.random.default_rng(seed)
     for name in ("box_bump", "bumpy", "l_shape"):
         for i in range(n_per_shape):
             fr = make_frame(mesh(name), rng, noise_m=noise_m,
                             occlude=0.3 if occlude_every and i % occlude_every == occlude_every - 1 else 0.0)
-            Tp = perturb_pose(fr.T_gt, 5.0, 0.005, rng)
+            Tp = perturb_pose(fr.T_gt, angle_deg, shift_m, rng)
             K_crop, depth_crop = crop_for(fr, Tp)
             yield fr.mesh, fr.T_gt, Tp, K_crop, depth_crop
 
@@ -246,9 +295,11 @@ def test_score_edge_cases():
     T_away[0, 3] += 1.0
     away = pose_score(m, K_crop, T_away, depth_crop)
     assert away.score == 0.0 and away.n_pixels == 0
-    # an observed mask term: perfect mask keeps the score, empty mask kills it
-    full = pose_score(m, K_crop, fr.T_gt, depth_crop, obs_mask=depth_crop > 0)
-    assert 0.0 <= full.score <= 1.0 and full.mask_agreement is not None
+    # the observed-mask term: the true mask keeps the score, an empty mask zeroes it
+    true_mask = render(m, K_crop, fr.T_gt, depth_crop.shape).mask
+    with_mask = pose_score(m, K_crop, fr.T_gt, depth_crop, obs_mask=true_mask)
+    assert with_mask.mask_agreement > 0.95 and with_mask.score > 0.9
+    assert pose_score(m, K_crop, fr.T_gt, depth_crop, obs_mask=np.zeros_like(true_mask)).score == 0.0
 
 
 def test_polish_then_score_never_worse():
@@ -266,78 +317,82 @@ def test_polish_then_score_never_worse():
 
 # -- measurements (not collected by pytest) ------------------------------------------------
 
-def _bench(n_time: int = 30, n_acc: int = 20, n_rank: int = 20) -> None:
-    from scflow2.geometry import scale_intrinsics  # noqa: F401  (keeps imports local)
-
+def _bench(with_variants: bool) -> None:
+    """Timing (wall and process CPU time: this machine shares its 2 cores with a training job),
+    accuracy vs steps, score ranking. Variants: the alternatives the defaults were chosen over."""
     m = mesh("bumpy")
     print(f"mesh 'bumpy': {len(m.faces)} faces, diameter {m.diameter * 1000:.0f} mm; crop {CROP}")
-    rng = np.random.default_rng(100)
-    frames = [make_frame(m, rng, noise_m=0.001) for _ in range(n_time)]
-    inits = [perturb_pose(f.T_gt, 3.0, 0.003, rng) for f in frames]
-    crops = [crop_for(f, T0) for f, T0 in zip(frames, inits)]
     cfg = PolishConfig()
-    polish_pose(m, crops[0][0], inits[0], crops[0][1], cfg)  # warm-up
-    times, renders = [], []
-    for T0, (K_crop, d) in zip(inits, crops):
-        t0 = time.perf_counter()
-        r = polish_pose(m, K_crop, T0, d, cfg)
-        times.append(time.perf_counter() - t0)
-        renders.append(r.renders)
-    print(f"default {cfg.steps} steps: median {np.median(times) * 1e3:.2f} ms, p90 {np.quantile(times, 0.9) * 1e3:.2f} ms"
-          f" over {n_time} poses (3 deg / 3 mm, 1 mm noise), mean renders {np.mean(renders):.2f}")
-    for score_cfg in ({},):
-        ts = []
+    for start in ((3.0, 0.003), (10.0, 0.010)):
+        rng = np.random.default_rng(100)
+        frames = [make_frame(m, rng, noise_m=0.001) for _ in range(30)]
+        inits = [perturb_pose(f.T_gt, start[0], start[1], rng) for f in frames]
+        crops = [crop_for(f, T0) for f, T0 in zip(frames, inits)]
+        polish_pose(m, crops[0][0], inits[0], crops[0][1], cfg)  # warm-up (BVH build)
+        wall, cpu, sc_wall, sc_cpu, runs = [], [], [], [], []
         for T0, (K_crop, d) in zip(inits, crops):
-            t0 = time.perf_counter()
-            pose_score(m, K_crop, T0, d, **score_cfg)
-            ts.append(time.perf_counter() - t0)
-        print(f"pose_score: median {np.median(ts) * 1e3:.2f} ms")
+            w0, c0 = time.perf_counter(), time.process_time()
+            r = polish_pose(m, K_crop, T0, d, cfg)
+            wall.append(time.perf_counter() - w0)
+            cpu.append(time.process_time() - c0)
+            runs.append((r.steps_run, r.renders))
+            w0, c0 = time.perf_counter(), time.process_time()
+            pose_score(m, K_crop, r.pose, d)
+            sc_wall.append(time.perf_counter() - w0)
+            sc_cpu.append(time.process_time() - c0)
+        sr, rr = np.mean(runs, 0)
+        print(f"polish default (steps {cfg.steps}), start {start[0]:.0f} deg / {start[1] * 1e3:.0f} mm, 1 mm noise, 30 poses:"
+              f" wall median {np.median(wall) * 1e3:.2f} ms (p90 {np.quantile(wall, 0.9) * 1e3:.2f}),"
+              f" CPU median {np.median(cpu) * 1e3:.2f} ms; mean steps run {sr:.1f}, renders {rr:.1f};"
+              f" pose_score wall {np.median(sc_wall) * 1e3:.2f} ms, CPU {np.median(sc_cpu) * 1e3:.2f} ms")
 
     variants = {"default": cfg}
-    extra = sys.argv[1:]
-    if "variants" in extra:
+    if with_variants:
         variants.update({
-            "stride1": replace(cfg, render_stride=1),
+            "render_stride1": replace(cfg, render_stride=1),
             "huber": replace(cfg, kernel="huber"),
-            "search1": replace(cfg, search_px=1),
-            "always_rerender": replace(cfg, rerender_px=0.0, rerender_m=0.0),
-            "never_rerender": replace(cfg, rerender_px=1e9, rerender_m=1e9),
+            "search_px1": replace(cfg, search_px=1),
+            "never_rerender": replace(cfg, max_renders=1),
+            "max_renders4": replace(cfg, max_renders=4),
+            "old_gates": replace(cfg, gate_start_m=0.02, gate_shrink=0.5),
         })
     for start in ((3.0, 0.003), (10.0, 0.010)):
         for occl in (0.0, 0.3):
             rng = np.random.default_rng(200)
             cases = []
             for name in ("box_bump", "bumpy", "l_shape"):
-                for _ in range(n_acc):
+                for _ in range(20):
                     fr = make_frame(mesh(name), rng, noise_m=0.001, occlude=occl)
                     T0 = perturb_pose(fr.T_gt, start[0], start[1], rng)
                     cases.append((fr, T0, crop_for(fr, T0)))
             base = np.median([add_m(fr.mesh, T0, fr.T_gt) for fr, T0, _ in cases])
             print(f"start {start[0]:.0f} deg / {start[1] * 1000:.0f} mm, occluder {occl:.0%}, 1 mm noise,"
-                  f" {len(cases)} cases: initial median ADD {base * 1000:.2f} mm")
+                  f" {len(cases)} cases (3 shapes): initial median ADD {base * 1000:.2f} mm;"
+                  " per steps: median / p90 ADD mm, median CPU ms")
             for vname, vcfg in variants.items():
                 row = []
-                for steps in range(1, 7):
+                for steps in (1, 2, 3, 4, 5, 6, 8, 10):
                     c = replace(vcfg, steps=steps)
                     adds, ts = [], []
                     for fr, T0, (K_crop, d) in cases:
-                        t0 = time.perf_counter()
+                        c0 = time.process_time()
                         res = polish_pose(fr.mesh, K_crop, T0, d, c)
-                        ts.append(time.perf_counter() - t0)
+                        ts.append(time.process_time() - c0)
                         adds.append(add_m(fr.mesh, res.pose, fr.T_gt))
-                    row.append(f"{steps}: {np.median(adds) * 1000:.2f} mm ({np.median(ts) * 1e3:.1f} ms)")
-                print(f"  {vname:>16}  " + "  ".join(row))
+                    row.append(f"{steps}: {np.median(adds) * 1e3:.2f}/{np.quantile(adds, 0.9) * 1e3:.2f} {np.median(ts) * 1e3:.1f}")
+                print(f"  {vname:>15}  " + " | ".join(row), flush=True)
 
-    wins, n = 0, 0
-    margins = []
-    for m_, T_gt, Tp, K_crop, d in ranking_cases(n_rank, seed=300):
-        a, b = pose_score(m_, K_crop, T_gt, d).score, pose_score(m_, K_crop, Tp, d).score
-        wins += a > b
-        margins.append(a - b)
-        n += 1
-    print(f"score ranking (GT vs 5 deg / 5 mm, 1 mm noise, 1/3 with 30 % occluder): {wins}/{n} = {wins / n:.1%},"
-          f" median margin {np.median(margins):.3f}, min margin {np.min(margins):.3f}")
+    for ang, shift in ((5.0, 0.005), (2.0, 0.002)):
+        wins, n, margins = 0, 0, []
+        rng_seed = 300 if ang == 5.0 else 301
+        for m_, T_gt, Tp, K_crop, d in ranking_cases(20, seed=rng_seed, angle_deg=ang, shift_m=shift):
+            a, b = pose_score(m_, K_crop, T_gt, d).score, pose_score(m_, K_crop, Tp, d).score
+            wins += a > b
+            margins.append(a - b)
+            n += 1
+        print(f"score ranking GT vs {ang:.0f} deg / {shift * 1e3:.0f} mm (1 mm noise, 1/3 with 30 % occluder): {wins}/{n}"
+              f" = {wins / n:.1%}, median margin {np.median(margins):.3f}, min margin {np.min(margins):.3f}")
 
 
 if __name__ == "__main__":
-    _bench()
+    _bench(with_variants="variants" in sys.argv[1:])

@@ -105,10 +105,12 @@ def check_depth(depth, shape: tuple[int, int] | None = None, name: str = "depth"
         raise InputError(f"{name} must be numeric, got dtype {depth.dtype}.")
     depth = depth.astype(np.float32)
     depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
-    valid = depth[depth > 0]
-    if valid.size and np.median(valid) > 20.0:
+    sub = depth[::4, ::4]  # the units check needs a robust statistic, not every pixel
+    valid = sub[sub > 0]
+    median = float(np.median(valid)) if valid.size else 0.0
+    if median > 20.0:
         raise InputError(
-            f"{name} looks like millimetres (median {np.median(valid):.0f}); the SDK expects "
+            f"{name} looks like millimetres (median {median:.0f}); the SDK expects "
             "metres: pass depth_mm / 1000 (or depth_raw * depth_scale / 1000 for BOP data)."
         )
     return depth

@@ -1,13 +1,14 @@
 """Depth polish: a few robust point-to-plane Gauss-Newton steps against the observed depth.
 
-ARCHITECTURE section 2, step 7 (beyond the paper). numpy only; one render per step at most.
+ARCHITECTURE section 2, step 7 (beyond the paper). numpy only; at most `max_renders` renders.
 
 Method, per step k = 0 .. steps-1 (T is T_cam_obj, metres):
-    1. Model points. Render the mesh at T (only when T moved, since the last render, by more
-       than `rerender_px` pixels or `rerender_m` metres at any bounding-box corner; otherwise
+    1. Model points. Render the mesh at T (at k = 0, then only when T moved, since the last
+       render, by more than `rerender_px` crop pixels or `rerender_m` metres at a bounding-box
+       corner, and at most `max_renders` times in all; otherwise
        the last render's object-frame hit points X_obj and normals n_obj are reused, moved by
-       the new T). The render uses K_crop scaled to the crop / `render_stride` grid
-       (`geometry.scale_intrinsics`), so it costs a quarter of a full-crop render at stride 2.
+       the new T). The render samples every `render_stride`-th crop pixel exactly
+       (K_s = diag(1/s, 1/s, 1) K_crop), so it costs a quarter of a full-crop render at s = 2.
     2. Projective association. x = T X_obj (camera), n = R n_obj; the observed point is
        the back-projection of depth_crop at the pixel nearest to K_crop x (optionally the
        nearest in 3-D within a (2 r + 1)^2 window, `search_px` = r). Kept if the observed
@@ -18,13 +19,23 @@ Method, per step k = 0 .. steps-1 (T is T_cam_obj, metres):
        1.4826 MAD(r)); weights w_i from the kernel (Tukey c = 4.685 sigma, or Huber
        c = 1.345 sigma).
     4. Solve the damped 6 x 6 normal equations (J^T W J + lambda I) xi = -J^T W r for a
-       twist xi = [v, w] about the pivot c (centroid of the associated model points, camera
-       frame): J_i = [n_i, (x_i - c) x n_i]; the rotation part is scaled by the object
+       twist xi = [v, w] about the pivot c = T (centre of the mesh's bounding box), camera
+       frame: J_i = [n_i, (x_i - c) x n_i]; the rotation part is scaled by the object
        radius so that both blocks are in metres and one isotropic lambda = damping x trace/6
-       damps both. The step is clipped to the gate (trust region).
+       damps both. With the pivot at the object's centre, the unobservable motions of
+       symmetric shapes (rotation of a sphere, of a cylinder about its axis) are pure
+       rotations. Directions whose eigenvalue is below weak_dof_rel x the largest (measured:
+       <= 4e-4 for a faceted sphere / cylinder, >= 6e-3 for the asymmetric test shapes) are
+       not updated at all: they would only fit noise (a sphere drifted 3-8 deg in rotation
+       without this). The step is clipped to the gate (trust region).
     5. T <- C exp(xi) C^-1 T, C = translation(c): a left update in the camera frame.
-Guards: fewer than `min_inliers` inliers at any step, or a non-finite solve, returns the
-input pose with a status flag; never NaN; bounded time (steps <= MAX_STEPS, O(S^2) a step).
+Guards (each returns the input pose with a status flag): fewer than `min_inliers` inliers at
+any step or fewer than `min_inlier_frac` of the rendered points at the first (a mostly
+occluded object: on the real LM-O frame the 86 %-occluded ape otherwise rotated 25 deg off
+its ground truth), a non-finite solve, a total motion above max(max_motion_m,
+max_motion_frac x diameter) or an inlier fraction that collapsed below `min_inlier_keep` x
+the first step's. Never NaN; bounded time (steps <= MAX_STEPS, <= max_renders renders,
+O(S^2) a step).
 """
 
 from __future__ import annotations
@@ -36,7 +47,7 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
-from ..geometry.camera import pixel_rays, project, scale_intrinsics
+from ..geometry.camera import project
 from ..geometry.se3 import se3_act, se3_exp
 from ..render import PreparedMesh, render
 
@@ -50,34 +61,54 @@ class PolishStatus(str, Enum):
     OK = "ok"  # polished (possibly converged early)
     DISABLED = "disabled"  # cfg.enabled is False or steps == 0: input pose returned
     NOT_VISIBLE = "not_visible"  # the mesh renders to (almost) nothing in the crop: input pose returned
-    DEGENERATE = "degenerate"  # too few inliers / singular system: input pose returned
+    NO_DEPTH = "no_depth"  # no valid observed depth in the crop: input pose returned
+    DEGENERATE = "degenerate"  # too few inliers (count or fraction) / singular system: input pose returned
+    DIVERGED = "diverged"  # moved too far or lost most of its inliers: input pose returned
 
 
 @dataclass(frozen=True)
 class PolishConfig:
-    """Depth polish settings (defaults chosen by the measurements in tests/test_polish_score.py).
+    """Depth polish settings (module docstring). Defaults chosen by the measurements of
+    `python tests/test_polish_score.py variants` (1 mm noise, crop 128, 3 shapes):
+    steps 8 with early stop (3 deg / 3 mm starts converge in ~4 steps, 10 deg / 10 mm in
+    5-8; the step cap only costs time when still moving); render_stride 2 (stride 1: ~0.02 mm
+    better ADD at 2.5x the time); max_renders 2 (never re-rendering: worse tails from
+    10 deg / 10 mm; more renders: no gain); gates 30 mm shrinking x0.8 (the earlier 20 mm
+    x0.5 gave a 2-5x higher 90th-percentile ADD from 10 deg / 10 mm); Tukey ~ Huber; search_px 0
+    (a 3 x 3 window search converged 2-3x slower).
 
-    steps: Gauss-Newton steps; kernel: "tukey" | "huber"; gates in metres (see module
-    docstring); min_inliers: fewer associated inliers than this -> input pose returned;
-    render_stride: the model is rendered on the crop / render_stride grid (1 = full crop).
+    steps: Gauss-Newton steps (<= MAX_STEPS); kernel: "tukey" | "huber"; gates and
+    noise_floor in metres; min_inliers, min_inlier_frac: fewer associated inliers than this
+    count, or than this fraction of the rendered model points, at the first step -> input
+    pose returned (DEGENERATE; e.g. a mostly occluded object); max_motion_m/_frac: a final
+    pose whose bounding-box corners moved more than max(max_motion_m, max_motion_frac x
+    diameter) from the input, or whose inlier fraction fell below min_inlier_keep x the
+    first step's -> input pose returned (DIVERGED); render_stride: the model is rendered on
+    every s-th crop pixel (1 = all).
     """
 
     enabled: bool = True
-    steps: int = 4
+    steps: int = 8
     kernel: str = "tukey"
-    gate_start_m: float = 0.02
+    gate_start_m: float = 0.03
     gate_start_frac: float = 0.1
-    gate_shrink: float = 0.5
+    gate_shrink: float = 0.8
     gate_min_m: float = 0.005
     noise_floor_m: float = 0.001
     min_inliers: int = 50
+    min_inlier_frac: float = 0.2
+    max_motion_m: float = 0.03
+    max_motion_frac: float = 0.25
+    min_inlier_keep: float = 0.5
     damping: float = 1e-4
+    weak_dof_rel: float = 1e-3
     render_stride: int = 2
-    rerender_px: float = 0.5
-    rerender_m: float = 0.002
+    rerender_px: float = 2.0
+    rerender_m: float = 0.005
+    max_renders: int = 2
     search_px: int = 0
     mask_dilate_frac: float = 0.08
-    min_step_m: float = 1e-5  # stop early when the step moves no box corner more than this
+    min_step_m: float = 5e-5  # stop early when the step moves no box corner more than this
 
     def __post_init__(self):
         if self.kernel not in KERNELS:
@@ -93,7 +124,9 @@ class PolishResult:
     """pose: (4, 4) float64 T_cam_obj (the input pose unless status is OK); steps_run: GN
     steps applied; inlier_fraction: inliers / rendered model points at the final pose;
     residual_rms_m: weighted RMS point-to-plane residual of the inliers at the final pose
-    (inf when nothing could be measured); renders: render calls made."""
+    (inf when nothing could be measured); renders: render calls made; weak_dofs: directions
+    of the last step's normal equations left unchanged as unobservable (e.g. 3 for a sphere,
+    1 for a cylinder, usually 0 otherwise; a large flat face seen head-on can give 1)."""
 
     pose: np.ndarray
     steps_run: int
@@ -101,6 +134,7 @@ class PolishResult:
     residual_rms_m: float
     renders: int
     status: PolishStatus = PolishStatus.OK
+    weak_dofs: int = 0
 
 
 @dataclass
@@ -115,14 +149,17 @@ class _Model:
 
 def _render_model(mesh: PreparedMesh, K_crop: np.ndarray, T: np.ndarray, shape: tuple[int, int],
                   cfg: PolishConfig) -> _Model:
-    stride = int(cfg.render_stride)
+    """Render on every render_stride-th crop pixel: render pixel (j, i) is crop pixel
+    (s j, s i) exactly (K_s = diag(1/s, 1/s, 1) K_crop), so at the render pose each model point
+    projects onto a crop pixel centre (no half-pixel bias in the association)."""
+    s = int(cfg.render_stride)
     h, w = shape
-    K_r = scale_intrinsics(K_crop, stride) if stride > 1 else K_crop
-    ren = render(mesh, K_r, T, (max(h // stride, 1), max(w // stride, 1)))
+    K_s = np.diag([1.0 / s, 1.0 / s, 1.0]) @ K_crop if s > 1 else K_crop
+    ren = render(mesh, K_s, T, ((h + s - 1) // s, (w + s - 1) // s))
     m = ren.mask
-    pts = ren.xyz_obj[m]
+    pts = np.ascontiguousarray(ren.xyz_obj[m])
     nrm = ren.normals_cam[m].astype(np.float64) @ T[:3, :3]  # R^T n for row vectors
-    full = m if stride == 1 else cv2.resize(m.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST).astype(bool)
+    full = m if s == 1 else np.repeat(np.repeat(m, s, 0), s, 1)[:h, :w]
     r = int(round(cfg.mask_dilate_frac * max(h, w)))
     keep = cv2.dilate(full.astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8)).astype(bool) if r > 0 else full
     return _Model(T.copy(), pts, nrm, keep)
@@ -137,34 +174,46 @@ def _moved(mesh: PreparedMesh, K: np.ndarray, T_a: np.ndarray, T_b: np.ndarray) 
     return d_m, float(np.linalg.norm(project(K, a) - project(K, b), axis=1).max())
 
 
-def _associate(model: _Model, T: np.ndarray, K: np.ndarray, depth: np.ndarray, rays: np.ndarray,
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise a x b for (M, 3) arrays (np.cross has a large per-call overhead)."""
+    out = np.empty_like(a)
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
+
+
+def _associate(model: _Model, T: np.ndarray, K: np.ndarray, K_inv: np.ndarray, depth: np.ndarray,
                gate: float, search_px: int):
     """-> (x_model_cam (M, 3), n_cam (M, 3), x_obs (M, 3)) for the gated correspondences."""
     h, w = depth.shape
     R, t = T[:3, :3], T[:3, 3]
     x = model.pts_obj @ R.T + t
-    n = model.nrm_obj @ R.T
-    front = x[:, 2] > 1e-6
-    x, n = x[front], n[front]
     uvw = x @ K.T
-    u = np.rint(uvw[:, 0] / uvw[:, 2])
-    v = np.rint(uvw[:, 1] / uvw[:, 2])
-    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    x, n, u, v = x[inside], n[inside], u[inside].astype(np.int64), v[inside].astype(np.int64)
-    if search_px > 0 and len(x):
+    z = uvw[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = np.rint(uvw[:, 0] / z)
+        v = np.rint(uvw[:, 1] / z)
+    ok = (z > 1e-6) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    idx = np.nonzero(ok)[0]
+    u, v = u[idx].astype(np.int64), v[idx].astype(np.int64)
+    if search_px > 0 and len(idx):
         r = int(search_px)
         du, dv = np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1))
         uu = np.clip(u[:, None] + du.ravel(), 0, w - 1)
         vv = np.clip(v[:, None] + dv.ravel(), 0, h - 1)
-        cand = rays[vv, uu] * depth[vv, uu][..., None]  # (M, k, 3)
-        dist = np.linalg.norm(cand - x[:, None], axis=2)
-        dist = np.where(depth[vv, uu] > 0, dist, np.inf)
+        zc = depth[vv, uu]
+        cand = np.stack([uu, vv, np.ones_like(uu)], -1) @ K_inv.T * zc[..., None]  # (M, k, 3)
+        dist = np.where(zc > 0, np.linalg.norm(cand - x[idx, None], axis=2), np.inf)
         best = np.argmin(dist, 1)
         u, v = uu[np.arange(len(u)), best], vv[np.arange(len(v)), best]
-    z_obs = depth[v, u]
-    ok = (z_obs > 0) & model.keep[v, u] & (np.abs(z_obs - x[:, 2]) < gate)
-    x_obs = rays[v[ok], u[ok]] * z_obs[ok, None]
-    return x[ok], n[ok], x_obs
+    flat = v * w + u
+    z_obs = depth.ravel()[flat]
+    good = (z_obs > 0) & model.keep.ravel()[flat] & (np.abs(z_obs - z[idx]) < gate)
+    idx, z_obs = idx[good], z_obs[good]
+    uv1 = np.stack([u[good], v[good], np.ones(len(idx))], 1).astype(np.float64)
+    x_obs = (uv1 @ K_inv.T) * z_obs[:, None]
+    return x[idx], model.nrm_obj[idx] @ R.T, x_obs
 
 
 def _weights(r: np.ndarray, cfg: PolishConfig) -> np.ndarray:
@@ -213,11 +262,13 @@ def polish_pose(
     if not cfg.enabled or cfg.steps == 0:
         return PolishResult(T0, 0, 0.0, float("inf"), 0, PolishStatus.DISABLED)
     h, w = depth.shape
-    if T0[2, 3] <= 1e-3 or not np.any(depth > 0):
-        status = PolishStatus.NOT_VISIBLE if T0[2, 3] <= 1e-3 else PolishStatus.DEGENERATE
-        return PolishResult(T0, 0, 0.0, float("inf"), 0, status)
-    rays = pixel_rays(K, h, w)
+    if T0[2, 3] <= 1e-3:
+        return PolishResult(T0, 0, 0.0, float("inf"), 0, PolishStatus.NOT_VISIBLE)
+    if not np.any(depth > 0):
+        return PolishResult(T0, 0, 0.0, float("inf"), 0, PolishStatus.NO_DEPTH)
+    K_inv = np.linalg.inv(K)
     radius = max(mesh.diameter / 2, 1e-4)
+    centre = mesh.bbox_corners.mean(0)
     gate0 = max(cfg.gate_start_m, cfg.gate_start_frac * mesh.diameter)
     model = _render_model(mesh, K, T0, (h, w), cfg)
     renders = 1
@@ -225,16 +276,18 @@ def polish_pose(
         return PolishResult(T0, 0, 0.0, float("inf"), renders, PolishStatus.NOT_VISIBLE)
     T = T0.copy()
     steps_run = 0
+    weak_dofs = 0
+    frac0 = 0.0
     for k in range(int(cfg.steps)):
         if k > 0:
             d_m, d_px = _moved(mesh, K, model.T, T)
-            if d_px > cfg.rerender_px * cfg.render_stride or d_m > cfg.rerender_m:
+            if renders < cfg.max_renders and (d_px > cfg.rerender_px or d_m > cfg.rerender_m):
                 model = _render_model(mesh, K, T, (h, w), cfg)
                 renders += 1
                 if len(model.pts_obj) < cfg.min_inliers:
                     return PolishResult(T0, steps_run, 0.0, float("inf"), renders, PolishStatus.DEGENERATE)
         gate = max(cfg.gate_min_m, gate0 * cfg.gate_shrink**k)
-        x, n, x_obs = _associate(model, T, K, depth, rays, gate, cfg.search_px)
+        x, n, x_obs = _associate(model, T, K, K_inv, depth, gate, cfg.search_px)
         if len(x) < cfg.min_inliers:
             return PolishResult(T0, steps_run, 0.0, float("inf"), renders, PolishStatus.DEGENERATE)
         r = np.einsum("ij,ij->i", n, x - x_obs)
@@ -242,17 +295,24 @@ def polish_pose(
         inl = wt > 0
         if inl.sum() < cfg.min_inliers:
             return PolishResult(T0, steps_run, 0.0, float("inf"), renders, PolishStatus.DEGENERATE)
+        if k == 0:
+            frac0 = float(inl.sum()) / len(model.pts_obj)
+            if frac0 < cfg.min_inlier_frac:
+                return PolishResult(T0, 0, frac0, float("inf"), renders, PolishStatus.DEGENERATE)
         x, n, r, wt = x[inl], n[inl], r[inl], wt[inl]
-        c = x.mean(0)
-        J = np.concatenate([n, np.cross(x - c, n) / radius], 1)  # (M, 6): [v, w * radius]
+        c = T[:3, :3] @ centre + T[:3, 3]  # pivot: the object's box centre (module docstring)
+        J = np.concatenate([n, _cross(x - c, n) / radius], 1)  # (M, 6): [v, w * radius]
         Jw = J * wt[:, None]
         H = Jw.T @ J
         g = Jw.T @ r
         lam = cfg.damping * np.trace(H) / 6 + 1e-12
         try:
-            xi = -np.linalg.solve(H + lam * np.eye(6), g)
+            e, V = np.linalg.eigh(H)
         except np.linalg.LinAlgError:
             return PolishResult(T0, steps_run, 0.0, float("inf"), renders, PolishStatus.DEGENERATE)
+        strong = e >= cfg.weak_dof_rel * max(e[-1], 1e-300)
+        weak_dofs = int(6 - strong.sum())
+        xi = -V @ np.where(strong, (V.T @ g) / (e + lam), 0.0)
         if not np.all(np.isfinite(xi)):
             return PolishResult(T0, steps_run, 0.0, float("inf"), renders, PolishStatus.DEGENERATE)
         size = max(np.linalg.norm(xi[:3]), np.linalg.norm(xi[3:]))  # metres (rotation at the rim)
@@ -270,6 +330,9 @@ def polish_pose(
     if not np.all(np.isfinite(T)):
         return PolishResult(T0, steps_run, 0.0, float("inf"), renders, PolishStatus.DEGENERATE)
     gate = max(cfg.gate_min_m, gate0 * cfg.gate_shrink**steps_run)
-    x, n, x_obs = _associate(model, T, K, depth, rays, gate, cfg.search_px)
+    x, n, x_obs = _associate(model, T, K, K_inv, depth, gate, cfg.search_px)
     frac, rms = _stats(x, n, x_obs, len(model.pts_obj), cfg)
-    return PolishResult(T, steps_run, frac, rms, renders, PolishStatus.OK)
+    moved_m, _ = _moved(mesh, K, T0, T)
+    if moved_m > max(cfg.max_motion_m, cfg.max_motion_frac * mesh.diameter) or frac < cfg.min_inlier_keep * frac0:
+        return PolishResult(T0, steps_run, frac, rms, renders, PolishStatus.DIVERGED, weak_dofs)
+    return PolishResult(T, steps_run, frac, rms, renders, PolishStatus.OK, weak_dofs)

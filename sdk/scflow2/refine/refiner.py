@@ -25,7 +25,9 @@ from .graphs import Graphs
 from .induced_flow import pose_induced_flow
 from .inputs import crop_inputs, grid_depth_from_crop
 from .manifest import load_manifest
+from .polish import PolishConfig, PolishStatus, polish_pose
 from .pose_update import POSE_UPDATE_MODES, compose_pose, relative_field
+from .score import pose_score
 
 MAX_ITERATIONS = 32
 
@@ -44,6 +46,8 @@ class RefinerConfig:
 
     rho: float = 1.1
     iterations: int | None = None
+    polish: PolishConfig = PolishConfig()  # depth polish after the network (polish.py)
+    select_by_score: bool = True  # return the best-scoring of initial / network / polished
     guard: bool = True  # keep the initial pose when the refined one is implausible
     guard_max_shift_diameters: float = 1.0  # moved further than this x the object diameter
     guard_max_rotation_deg: float = 90.0
@@ -52,15 +56,16 @@ class RefinerConfig:
 @dataclass(frozen=True)
 class RefineResult:
     """pose: (4, 4) float64 T_cam_obj, metres; poses: the pose after every iteration
-    (poses[0] is the initial pose); score: depth agreement in [0, 1] of the final pose
-    (fraction of visible grid cells whose observed depth is within 1 cm of the model);
-    timings_ms: per stage."""
+    (poses[0] is the initial pose, then one per network iteration); score: the depth/edge
+    agreement in [0, 1] of the returned pose (score.pose_score); chosen: which candidate was
+    returned ("initial", "network" or "polished"); timings_ms: per stage."""
 
     pose: np.ndarray
     initial_pose: np.ndarray
     poses: list[np.ndarray]
     status: Status
     score: float
+    chosen: str = "network"
     timings_ms: dict[str, float] = field(default_factory=dict)
 
 
@@ -75,6 +80,8 @@ class _Prepared:
     grid_ren_depth: np.ndarray
     grid_real_depth: np.ndarray
     K_grid: np.ndarray
+    K_crop: np.ndarray
+    depth_crop: np.ndarray  # observed depth in the crop, unmasked (polish and score mask themselves)
     status: Status
 
 
@@ -126,12 +133,13 @@ class PoseRefiner:
             status = Status.OUT_OF_IMAGE
         elif grid.mask.sum() == 0:
             status = Status.NOT_VISIBLE
-        inp = crop_inputs(warp_rgb(rgb, box), warp_depth(depth, box), ren.rgb, ren.depth, ren.mask,
+        depth_crop = warp_depth(depth, box)
+        inp = crop_inputs(warp_rgb(rgb, box), depth_crop, ren.rgb, ren.depth, ren.mask,
                           K_crop, P0[:3, 3], mesh.diameter / 2)
         if status is Status.OK and not np.any(inp.real_depth_masked > 0):
             status = Status.NO_DEPTH
         return _Prepared(P0, inp, grid.xyz_obj, grid.mask, grid.depth, grid_depth_from_crop(inp.real_depth_masked, stride),
-                         K_grid, status)
+                         K_grid, K_crop, depth_crop, status)
 
     # -- the loop -----------------------------------------------------------------------
     def refine(self, rgb, depth, K, mesh, pose, *, iterations: int | None = None) -> RefineResult:
@@ -165,11 +173,35 @@ class PoseRefiner:
         results = []
         for i, p in enumerate(preps):
             traj = trajectories[i]
-            timings = {"mesh_prepare": (t["mesh"] - t["start"]) * 1e3, "crop_render": (t["crop_render"] - t["mesh"]) * 1e3,
-                       **{k: v * 1e3 for k, v in stage.items()}, "total": (t["loop"] - t["start"]) * 1e3}
             pose, status = self._guard(P0s[i], traj[-1], prepared_meshes[i].diameter, p.status)
-            results.append(RefineResult(pose, P0s[i].copy(), traj, status, _grid_score(p, pose), timings))
+            pose, score, chosen, t_sel = self._select(prepared_meshes[i], p, P0s[i], pose, status)
+            timings = {"mesh_prepare": (t["mesh"] - t["start"]) * 1e3, "crop_render": (t["crop_render"] - t["mesh"]) * 1e3,
+                       **{k: v * 1e3 for k, v in stage.items()}, **t_sel}
+            timings["total"] = (time.perf_counter() - t["start"]) * 1e3
+            results.append(RefineResult(pose, P0s[i].copy(), traj, status, score, chosen, timings))
         return results
+
+    def _select(self, mesh: PreparedMesh, p: _Prepared, P0: np.ndarray, P_net: np.ndarray, status: Status):
+        """Section 2, step 7: score the initial and the network pose against the observed depth,
+        polish the better one, and return the best-scoring of the three (ties keep the earlier
+        candidate, so the initial pose wins a tie). -> (pose, score, chosen, timings_ms)."""
+        t0 = time.perf_counter()
+        if status not in (Status.OK, Status.DIVERGED) or not self.config.select_by_score:
+            score = pose_score(mesh, p.K_crop, P_net, p.depth_crop).score if status is not Status.OUT_OF_IMAGE else 0.0
+            return P_net, score, "network" if status is Status.OK else "initial", {"select_ms": (time.perf_counter() - t0) * 1e3}
+        names, cands = ["initial", "network"], [P0, P_net]
+        if status is Status.DIVERGED:  # the guard already reverted to P0
+            names, cands = ["initial"], [P0]
+        scores = [pose_score(mesh, p.K_crop, T, p.depth_crop).score for T in cands]
+        j = int(np.argmax(scores))
+        t1 = time.perf_counter()
+        pol = polish_pose(mesh, p.K_crop, cands[j], p.depth_crop, self.config.polish)
+        if pol.status is PolishStatus.OK:
+            s = pose_score(mesh, p.K_crop, pol.pose, p.depth_crop).score
+            if s > scores[j]:
+                names, cands, scores, j = names + ["polished"], cands + [pol.pose], scores + [s], len(cands)
+        t2 = time.perf_counter()
+        return cands[j].copy(), float(scores[j]), names[j], {"score_ms": (t1 - t0) * 1e3, "polish_ms": (t2 - t1) * 1e3}
 
     def _guard(self, P0: np.ndarray, P: np.ndarray, diameter: float, status: Status) -> tuple[np.ndarray, Status]:
         """Divergence guard: a non-finite pose is never returned; with config.guard, neither is
@@ -230,20 +262,3 @@ class PoseRefiner:
             raise InputError(f"iterations must be an integer in [0, {MAX_ITERATIONS}], got {n!r}.")
         return int(n)
 
-
-def _grid_score(p: _Prepared, T_cam_obj: np.ndarray, tol_m: float = 0.01) -> float:
-    """Fraction of P0-visible grid points that, moved to T_cam_obj, agree with the observed grid
-    depth at their new cell within tol_m (cells with no observed depth are skipped)."""
-    if p.status not in (Status.OK, Status.NO_DEPTH) or not p.grid_mask.any():
-        return 0.0
-    pts = p.grid_xyz[p.grid_mask] @ T_cam_obj[:3, :3].T + T_cam_obj[:3, 3]
-    uvw = pts @ p.K_grid.T
-    uv = np.round(uvw[:, :2] / np.maximum(uvw[:, 2:3], 1e-9)).astype(int)
-    g = p.grid_mask.shape[0]
-    inside = np.all((uv >= 0) & (uv < g), 1)
-    obs = np.zeros(len(pts))
-    obs[inside] = p.grid_real_depth[uv[inside, 1], uv[inside, 0]]
-    has = obs > 0
-    if not has.any():
-        return 0.0
-    return float(np.mean(np.abs(obs[has] - pts[has, 2]) < tol_m))

@@ -22,11 +22,16 @@ pose does not cover. edge_agreement = 1 - (such pixels) / (ring pixels with dept
 the ring has no depth.
 Mask term (only when obs_mask, an (S, S) bool observed object mask, is given):
 mask_agreement = IoU(rendered mask, obs_mask) on the subsampled grid.
-    score = depth_agreement * (1 - EDGE_WEIGHT (1 - edge_agreement))  [* mask_agreement]^(1/2)
-(the square root, i.e. a geometric mean, only when the mask term is present).
+    s_d   = depth_agreement * (1 - EDGE_WEIGHT * (1 - edge_agreement)),  EDGE_WEIGHT = 0.5
+    score = s_d                                (no obs_mask)
+    score = sqrt(s_d * mask_agreement)         (with obs_mask: a geometric mean)
 robust_residual_m = mean over agree + behind pixels of min(|d_i|, tol) (tol when none).
-tol_m defaults to max(5 mm, 0.02 x diameter). No valid depth under the model: score 0
-(or sqrt(0 * IoU) = 0), never NaN.
+tol_m defaults to max(10 mm, 0.02 x diameter): on synthetic 1 mm-noise frames 5, 7.5 and
+10 mm rank alike (GT above 1-5 deg / mm perturbations in 97-100 %), while on the real LM-O
+frame (depth 3-6 mm behind the ground-truth render for several objects) GT beat 5 deg / 5 mm
+perturbations in 75 % of 80 cases at 5 mm and 86 % at 10 mm. The soft kernel keeps
+millimetre differences visible inside the tolerance. No valid depth under the model:
+score 0 (or sqrt(0 * IoU) = 0), never NaN.
 """
 
 from __future__ import annotations
@@ -41,7 +46,7 @@ from ..render import PreparedMesh, render
 OCCLUDED_WEIGHT = 0.25
 EDGE_RING_PX = 2
 EDGE_WEIGHT = 0.5
-TOL_MIN_M = 0.005
+TOL_MIN_M = 0.01
 TOL_DIAMETER_FRAC = 0.02
 
 
@@ -62,7 +67,7 @@ class ScoreResult:
 
 
 def default_tol_m(mesh: PreparedMesh) -> float:
-    """max(5 mm, 2 % of the diameter)."""
+    """max(10 mm, 2 % of the diameter)."""
     return max(TOL_MIN_M, TOL_DIAMETER_FRAC * mesh.diameter)
 
 
