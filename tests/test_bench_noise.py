@@ -107,12 +107,13 @@ def test_icp_rows_skipped_with_a_warning_without_open3d(monkeypatch):
 
 def test_icp_improves_a_small_error(bumpy_source):
     pytest.importorskip("open3d")
-    frame = bn.make_frame(np.random.default_rng(3), [bumpy_source], 0)
-    (T0,) = bn.initial_poses([frame], 5, seed=1)
-    e0 = bn.evaluate_pose(frame, T0)["mssd_m"]
+    # several frames: on a single cluttered frame point-to-plane ICP can end worse than it began
+    frames = [bn.make_frame(np.random.default_rng(seed), [bumpy_source], seed) for seed in range(4)]
+    T0s = bn.initial_poses(frames, 5, seed=1)
+    e0 = np.array([bn.evaluate_pose(f, T0)["mssd_m"] for f, T0 in zip(frames, T0s)])
     for kind in ("point_to_plane", "gicp"):
-        P = bn.IcpMethod(kind)(frame, T0)
-        assert bn.evaluate_pose(frame, P)["mssd_m"] < e0, kind
+        e = np.array([bn.evaluate_pose(f, bn.IcpMethod(kind)(f, T0))["mssd_m"] for f, T0 in zip(frames, T0s)])
+        assert np.sum(e < e0) >= 3 and e.sum() < 0.75 * e0.sum(), (kind, e / e0)
 
 
 @pytest.mark.skipif(not LMO_DIR.is_dir(), reason="shared LM-O frame not present")
