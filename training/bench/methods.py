@@ -18,7 +18,8 @@ from typing import Callable, Sequence, Union
 import cv2
 import numpy as np
 
-from scflow2.geometry.se3 import se3_act
+from scflow2 import RefinerConfig
+from scflow2.geometry.se3 import rotation_angle_deg, se3_act
 from scflow2.render import render
 
 from ..scene import SceneConfig
@@ -40,13 +41,15 @@ class Scflow2Method:
     reuses them and reports their time."""
 
     def __init__(self, model_dir: str | Path | None = None, iterations: int | None = None, threads: int | None = None,
-                 refiner=None):
-        from scflow2 import PoseRefiner, default_model_dir
+                 refiner=None, config=None):
+        from scflow2 import PoseRefiner, RefinerConfig, default_model_dir
 
         self.model_dir = Path(model_dir) if model_dir is not None else default_model_dir()
-        self.refiner = refiner if refiner is not None else PoseRefiner.from_onnx(self.model_dir, threads=threads)
+        self.refiner = refiner if refiner is not None else PoseRefiner.from_onnx(
+            self.model_dir, threads=threads, config=config or RefinerConfig())
         self.iterations = iterations
         self._memo: dict = {}
+        self.outcomes: dict[int, list[tuple[str, str]]] = {}  # level (deg) -> [(chosen, status)]
 
     def __call__(self, frame: Frame, T0: np.ndarray) -> PoseOut:
         key = (id(frame), np.asarray(T0, np.float64).tobytes(), self.iterations)
@@ -54,6 +57,8 @@ class Scflow2Method:
             t0 = time.perf_counter()
             res = self.refiner.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0, iterations=self.iterations)
             dt = time.perf_counter() - t0
+            level = int(round(rotation_angle_deg(T0[:3, :3] @ frame.T_gt[:3, :3].T)))
+            self.outcomes.setdefault(level, []).append((res.chosen, res.status.value))
             if len(self._memo) > 32:
                 self._memo.clear()
             self._memo[key] = (res.pose, dt)
@@ -172,7 +177,7 @@ def chain(first: Method, second: Method) -> Method:
 
 def build_methods(names: Sequence[str], model_dir: str | Path | None = None, iterations: int | None = None,
                   icp_kwargs: dict | None = None) -> dict[str, Method]:
-    """Standard methods by name: initial, scflow2, icp, gicp, scflow2+icp. ICP rows are
+    """Standard methods by name: initial, network, polish, scflow2, icp, gicp, scflow2+icp. ICP rows are
     skipped with a warning when open3d cannot be imported."""
     unknown = [n for n in names if n not in DEFAULT_METHODS]
     if unknown:
@@ -192,6 +197,10 @@ def build_methods(names: Sequence[str], model_dir: str | Path | None = None, ite
     for n in names:
         if n == "initial":
             out[n] = initial_method
+        elif n == "network":
+            out[n] = Scflow2Method(model_dir, iterations, config=RefinerConfig(select_by_score=False))
+        elif n == "polish":
+            out[n] = Scflow2Method(model_dir, iterations=0)
         elif n in ("scflow2", "scflow2+icp"):
             if n == "scflow2+icp" and not icp_ok:
                 continue

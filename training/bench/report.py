@@ -96,6 +96,11 @@ def write_sweep_report(out: Path, res: dict, meta: dict) -> None:
               "delta 15 mm, tau 0.05-0.5 d. MSSD / MSPD / ADD on "
               f"{N_MODEL_POINTS} points uniform on the surface; no symmetries (identity only) for these meshes. "
               "Times are wall-clock on this machine under `nice` with other jobs running."]
+    for name, per_level in res.get("selection", {}).items():
+        lines += ["", f"Which pose `{name}` returned (share of instances) and how often the divergence guard fired:", "",
+                  "| level | initial | network | polished | guard fired |", "|---|---|---|---|---|"]
+        for L, r in per_level.items():
+            lines.append(f"| {L} | {r['initial']:.2f} | {r['network']:.2f} | {r['polished']:.2f} | {r['guard']:.2f} |")
     if meta.get("skipped"):
         lines += ["", f"Skipped rows: {meta['skipped']}"]
     (out / "noise_sweep.md").write_text("\n".join(lines) + "\n")

@@ -254,6 +254,22 @@ def _run_meta(args: argparse.Namespace, command: str, n: int, levels: list, mesh
                         "visib_fract": f.visib_fract} for f in frames]}
 
 
+def selection_rates(methods: dict[str, Method]) -> dict:
+    """Per scflow2-based row and level: how often the refiner returned the initial, network or
+    polished pose, and how often the divergence guard fired (status 'diverged')."""
+    out = {}
+    for name, m in methods.items():
+        outcomes = getattr(m, "outcomes", None)
+        if not outcomes:
+            continue
+        out[name] = {}
+        for level, rows in sorted(outcomes.items()):
+            chosen = [c for c, _ in rows]
+            out[name][level] = {k: chosen.count(k) / len(rows) for k in ("initial", "network", "polished")}
+            out[name][level]["guard"] = sum(st == "diverged" for _, st in rows) / len(rows)
+    return out
+
+
 def main(argv: Sequence[str] | None = None, prog: str | None = None, extra_methods: dict[str, Method] | None = None) -> dict:
     """Run the noise sweep (or --iteration-sweep); `bop` as the first argument runs main_bop.
     extra_methods: more rows (name -> callable(frame, T_init) -> pose) added to the standard ones."""
@@ -284,6 +300,7 @@ def main(argv: Sequence[str] | None = None, prog: str | None = None, extra_metho
     meta["methods"] = list(methods)
     meta["skipped"] = [m for m in names if m not in methods]
     res = run_sweep(frames, methods, levels, args.seed, args.out, progress)
+    res["selection"] = selection_rates(methods)
     meta.update(wall_s=time.perf_counter() - t_start, peak_rss_mib=peak_rss_mib())
     write_sweep_report(args.out, res, meta)
     if "initial" in res["aggregates"]:
