@@ -14,7 +14,8 @@ from typing import Callable
 
 import numpy as np
 import trimesh
-from trimesh.ray.ray_pyembree import RayMeshIntersector
+from embreex import rtcore, rtcore_scene
+from embreex.mesh_construction import TriangleMesh
 
 from ..errors import InputError
 
@@ -52,6 +53,25 @@ def appearance_from_trimesh(mesh: trimesh.Trimesh) -> Appearance:
     except (AttributeError, ValueError):
         pass
     return Appearance()
+
+
+_DEVICE = None  # one Embree device for every scene of the process
+
+
+class EmbreeBVH:
+    """An embreex scene on the process-wide device. As trimesh's embreex wrapper does, vertices
+    are shifted to the box corner and scaled to ~100 units for float32 precision. (trimesh's
+    wrapper makes a new Embree device per scene; a process then crashes after ~1000 meshes.)"""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray):
+        global _DEVICE
+        if _DEVICE is None:
+            _DEVICE = rtcore.EmbreeDevice()
+        self.origin = vertices.min(axis=0)
+        self.scale = 100.0 / max(float(np.ptp(vertices, axis=0).max()), 1e-12)
+        self.scene = rtcore_scene.EmbreeScene(_DEVICE)
+        TriangleMesh(scene=self.scene, vertices=((vertices - self.origin) * self.scale).astype(np.float32),
+                     indices=faces.astype(np.int32))
 
 
 class PreparedMesh:
@@ -128,11 +148,9 @@ class PreparedMesh:
         return self.vertices[self.faces]
 
     @cached_property
-    def embree(self):
-        """trimesh's embreex scene wrapper (vertices shifted by `.origin`, scaled by `.scale`).
-
-        Built on first use and kept: trimesh's own cache re-hashes the mesh on every access."""
-        return RayMeshIntersector(self._trimesh)._scene
+    def embree(self) -> "EmbreeBVH":
+        """The Embree BVH (vertices shifted by `.origin`, scaled by `.scale`), built on first use."""
+        return EmbreeBVH(self.vertices, self.faces)
 
     @cached_property
     def sample_points(self) -> np.ndarray:

@@ -1,0 +1,74 @@
+"""The bundled default model: its ONNX graphs agree with the committed torch checkpoint they
+were exported from (graph outputs to 1e-4, the 8-iteration trajectory to 1e-5 m / 1e-4 rad)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+import scflow2  # noqa: E402
+from scflow2.geometry import perturb_pose  # noqa: E402
+from scflow2_export.graphs import EncoderGraph, example_inputs  # noqa: E402
+from scflow2_training.model import ModelConfig, SCFlow2Lite  # noqa: E402
+
+from conftest import REPO  # noqa: E402
+
+CHECKPOINT = REPO / "training" / "checkpoints" / "default" / "model.pt"
+
+
+@pytest.fixture(scope="module")
+def trained():
+    if not CHECKPOINT.exists():
+        pytest.skip("no committed default checkpoint")
+    ckpt = torch.load(CHECKPOINT, map_location="cpu", weights_only=False)
+    model = SCFlow2Lite(ModelConfig.from_dict(ckpt["config"]))
+    model.load_state_dict(ckpt["model"])
+    return model.eval(), ckpt
+
+
+def test_bundled_model_comes_from_the_checkpoint(trained):
+    _, ckpt = trained
+    manifest = json.loads((scflow2.default_model_dir() / "manifest.json").read_text())
+    assert manifest["provenance"]["step"] == ckpt["step"]
+
+
+def test_bundled_graphs_match_torch(trained):
+    model, _ = trained
+    ref = scflow2.PoseRefiner.from_onnx(scflow2.default_model_dir())
+    ex = example_inputs(model.cfg, batch=2)
+    with torch.no_grad():
+        want = EncoderGraph(model)(*ex["encoder"])
+        got = ref.graphs.encode(*(x.numpy() for x in ex["encoder"]))
+        for w, g in zip(want, (*got.corr, got.h0, got.inp)):
+            np.testing.assert_allclose(g, w.numpy(), atol=1e-4, rtol=1e-4)
+        want = model.pose_head(*ex["pose_head"])
+        got = ref.graphs.pose_head(ex["pose_head"][0].numpy())
+        for w, g in zip(want, (got.rot6d, got.dt)):
+            np.testing.assert_allclose(g, w.numpy(), atol=1e-4, rtol=1e-4)
+
+
+def test_bundled_trajectory_matches_torch(trained):
+    model, _ = trained
+    from scflow2.demo import sample_frame
+
+    f = sample_frame(0)
+    ref = scflow2.PoseRefiner.from_onnx(scflow2.default_model_dir())
+    P0 = perturb_pose(f.T_gt, 8, 0.008, np.random.default_rng(2))
+    res = ref.refine(f.rgb, f.depth, f.K, f.mesh, P0, iterations=8)
+    p = ref._prepare(f.rgb, f.depth, f.K, f.mesh, P0)
+    t = lambda a: torch.from_numpy(np.asarray(a, np.float32))[None]  # noqa: E731
+    batch = {"real_rgb": t(p.inputs.real_rgb), "real_xyz": t(p.inputs.real_xyz), "ren_rgb": t(p.inputs.ren_rgb),
+             "ren_xyz": t(p.inputs.ren_xyz), "grid_xyz_obj": t(p.grid_xyz), "grid_mask": t(p.grid_mask),
+             "grid_ren_depth": t(p.grid_ren_depth), "grid_real_depth": t(p.grid_real_depth), "K_grid": t(p.K_grid),
+             "T0": t(P0)}
+    with torch.no_grad():
+        poses = model(batch, iters=8)["poses"]
+    for k, P in enumerate(poses, start=1):
+        Pt = P[0].double().numpy()
+        assert np.abs(res.poses[k][:3, 3] - Pt[:3, 3]).max() < 1e-5, k
+        dR = res.poses[k][:3, :3] @ Pt[:3, :3].T
+        assert np.abs((dR - dR.T) / 2).max() < 1e-4, k
