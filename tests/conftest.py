@@ -52,3 +52,25 @@ def K_vga() -> np.ndarray:
 def random_pose(rng: np.random.Generator, z: float = 0.6, xy: float = 0.05) -> np.ndarray:
     """A random rotation at about z metres in front of the camera."""
     return make_pose(random_rotation(rng), [rng.uniform(-xy, xy), rng.uniform(-xy, xy), z])
+
+
+def torch_batch(prepared, T0: np.ndarray) -> dict:
+    """The training-model batch (B = 1) holding exactly what the SDK prepared for one object."""
+    import torch
+
+    t = lambda a: torch.from_numpy(np.asarray(a, np.float32))[None]  # noqa: E731
+    p = prepared
+    return {"real_rgb": t(p.inputs.real_rgb), "real_xyz": t(p.inputs.real_xyz), "ren_rgb": t(p.inputs.ren_rgb),
+            "ren_xyz": t(p.inputs.ren_xyz), "grid_xyz_obj": t(p.grid_xyz), "grid_mask": t(p.grid_mask),
+            "grid_ren_depth": t(p.grid_ren_depth), "grid_real_depth": t(p.grid_real_depth), "K_grid": t(p.K_grid),
+            "T0": t(T0)}
+
+
+def assert_trajectory_matches(sdk_poses: list, torch_poses: list) -> None:
+    """SDK poses after each iteration vs torch: translation to 1e-5 m, rotation to 1e-4 rad."""
+    assert len(sdk_poses) == len(torch_poses) + 1
+    for k, P in enumerate(torch_poses, start=1):
+        Pt = P[0].double().numpy()
+        assert np.abs(sdk_poses[k][:3, 3] - Pt[:3, 3]).max() < 1e-5, k
+        dR = sdk_poses[k][:3, :3] @ Pt[:3, :3].T
+        assert np.abs((dR - dR.T) / 2).max() < 1e-4, k  # angle to first order (trace is ill-conditioned)

@@ -15,7 +15,7 @@ from scflow2.geometry import perturb_pose  # noqa: E402
 from scflow2_export.graphs import EncoderGraph, example_inputs  # noqa: E402
 from scflow2_training.model import ModelConfig, SCFlow2Lite  # noqa: E402
 
-from conftest import REPO  # noqa: E402
+from conftest import REPO, assert_trajectory_matches, torch_batch  # noqa: E402
 
 CHECKPOINT = REPO / "training" / "checkpoints" / "default" / "model.pt"
 
@@ -60,15 +60,7 @@ def test_bundled_trajectory_matches_torch(trained):
     P0 = perturb_pose(f.T_gt, 8, 0.008, np.random.default_rng(2))
     res = ref.refine(f.rgb, f.depth, f.K, f.mesh, P0, iterations=8)
     p = ref._prepare(f.rgb, f.depth, f.K, f.mesh, P0)
-    t = lambda a: torch.from_numpy(np.asarray(a, np.float32))[None]  # noqa: E731
-    batch = {"real_rgb": t(p.inputs.real_rgb), "real_xyz": t(p.inputs.real_xyz), "ren_rgb": t(p.inputs.ren_rgb),
-             "ren_xyz": t(p.inputs.ren_xyz), "grid_xyz_obj": t(p.grid_xyz), "grid_mask": t(p.grid_mask),
-             "grid_ren_depth": t(p.grid_ren_depth), "grid_real_depth": t(p.grid_real_depth), "K_grid": t(p.K_grid),
-             "T0": t(P0)}
+    batch = torch_batch(p, P0)
     with torch.no_grad():
         poses = model(batch, iters=8)["poses"]
-    for k, P in enumerate(poses, start=1):
-        Pt = P[0].double().numpy()
-        assert np.abs(res.poses[k][:3, 3] - Pt[:3, 3]).max() < 1e-5, k
-        dR = res.poses[k][:3, :3] @ Pt[:3, :3].T
-        assert np.abs((dR - dR.T) / 2).max() < 1e-4, k
+    assert_trajectory_matches(res.poses, poses)

@@ -23,6 +23,8 @@ from scflow2_export.export_onnx import export_model  # noqa: E402
 from scflow2_export.graphs import EncoderGraph, example_inputs  # noqa: E402
 from scflow2_training.model import ModelConfig, SCFlow2Lite  # noqa: E402
 
+from conftest import assert_trajectory_matches, torch_batch  # noqa: E402
+
 
 def _randomise(model: SCFlow2Lite) -> SCFlow2Lite:
     """Random weights everywhere (the zero-initialised heads would hide mismatches)."""
@@ -82,20 +84,10 @@ def test_refine_loop_matches_torch(exported, frame):
     P0 = perturb_pose(T, 8, 0.008, np.random.default_rng(3))
     res = ref.refine(rgb, depth, K, pm, P0, iterations=8)
     p = ref._prepare(rgb, depth, K, pm, P0)
-    f32 = lambda a: torch.from_numpy(np.asarray(a, np.float32))[None]  # noqa: E731
-    batch = {"real_rgb": f32(p.inputs.real_rgb), "real_xyz": f32(p.inputs.real_xyz), "ren_rgb": f32(p.inputs.ren_rgb),
-             "ren_xyz": f32(p.inputs.ren_xyz), "grid_xyz_obj": f32(p.grid_xyz), "grid_mask": f32(p.grid_mask),
-             "grid_ren_depth": f32(p.grid_ren_depth), "grid_real_depth": f32(p.grid_real_depth), "K_grid": f32(p.K_grid),
-             "T0": torch.from_numpy(P0)[None].float()}
+    batch = torch_batch(p, P0)
     with torch.no_grad():
         poses = model(batch, iters=8)["poses"]
-    assert len(res.poses) == 9
-    for k, P in enumerate(poses, start=1):
-        Pt = P[0].double().numpy()
-        assert np.abs(res.poses[k][:3, 3] - Pt[:3, 3]).max() < 1e-5, k
-        dR = res.poses[k][:3, :3] @ Pt[:3, :3].T
-        skew = (dR - dR.T) / 2  # rotation angle to first order (trace is ill-conditioned near 0)
-        assert np.abs(skew).max() < 1e-4, k
+    assert_trajectory_matches(res.poses, poses)
     assert np.isfinite(res.pose).all() and res.status is scflow2.Status.OK
 
 
