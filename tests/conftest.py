@@ -54,23 +54,31 @@ def random_pose(rng: np.random.Generator, z: float = 0.6, xy: float = 0.05) -> n
     return make_pose(random_rotation(rng), [rng.uniform(-xy, xy), rng.uniform(-xy, xy), z])
 
 
-def torch_batch(prepared, T0: np.ndarray) -> dict:
-    """The training-model batch (B = 1) holding exactly what the SDK prepared for one object."""
+def torch_batch(refiner, rgb, depth, K, mesh: PreparedMesh, T0: np.ndarray) -> tuple[dict, np.ndarray]:
+    """The training-model batch (B = 1) holding exactly what the SDK prepares for one object
+    (on the bounding-box-centred mesh), and T_obj_centred to map SDK poses into that frame."""
     import torch
 
+    from scflow2.geometry import make_pose
+
+    mesh_c, c = mesh.centred
+    C = make_pose(np.eye(3), c)
+    T0 = T0 @ C
+    p = refiner._prepare(rgb, depth, K, mesh_c, T0)
     t = lambda a: torch.from_numpy(np.asarray(a, np.float32))[None]  # noqa: E731
-    p = prepared
     return {"real_rgb": t(p.inputs.real_rgb), "real_xyz": t(p.inputs.real_xyz), "ren_rgb": t(p.inputs.ren_rgb),
             "ren_xyz": t(p.inputs.ren_xyz), "grid_xyz_obj": t(p.grid_xyz), "grid_mask": t(p.grid_mask),
             "grid_ren_depth": t(p.grid_ren_depth), "grid_real_depth": t(p.grid_real_depth), "K_grid": t(p.K_grid),
-            "T0": t(T0)}
+            "T0": t(T0)}, C
 
 
-def assert_trajectory_matches(sdk_poses: list, torch_poses: list) -> None:
-    """SDK poses after each iteration vs torch: translation to 1e-5 m, rotation to 1e-4 rad."""
+def assert_trajectory_matches(sdk_poses: list, torch_poses: list, C: np.ndarray) -> None:
+    """SDK poses after each iteration (mapped into the centred frame by C) vs torch:
+    translation to 1e-5 m, rotation to 1e-4 rad."""
     assert len(sdk_poses) == len(torch_poses) + 1
     for k, P in enumerate(torch_poses, start=1):
         Pt = P[0].double().numpy()
-        assert np.abs(sdk_poses[k][:3, 3] - Pt[:3, 3]).max() < 1e-5, k
-        dR = sdk_poses[k][:3, :3] @ Pt[:3, :3].T
+        Ps = sdk_poses[k] @ C
+        assert np.abs(Ps[:3, 3] - Pt[:3, 3]).max() < 1e-5, k
+        dR = Ps[:3, :3] @ Pt[:3, :3].T
         assert np.abs((dR - dR.T) / 2).max() < 1e-4, k  # angle to first order (trace is ill-conditioned)

@@ -110,8 +110,8 @@ def test_samples_run(tmp_path, script, extra):
     if "lmo" in script or "bop" in script:
         if not LMO_DIR.exists():
             pytest.skip("shared LM-O frame not available")
-    out = tmp_path / ("refined.csv" if script == "refine_bop_file.py" else "out")
+    out = tmp_path / "out"
     proc = subprocess.run([sys.executable, str(REPO / "samples" / script), *extra, "--out", str(out)],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
-    assert out.exists()
+    assert out.is_dir() and any(out.iterdir())

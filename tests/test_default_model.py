@@ -59,8 +59,7 @@ def test_bundled_trajectory_matches_torch(trained):
     ref = scflow2.PoseRefiner.from_onnx(scflow2.default_model_dir())
     P0 = perturb_pose(f.T_gt, 8, 0.008, np.random.default_rng(2))
     res = ref.refine(f.rgb, f.depth, f.K, f.mesh, P0, iterations=8)
-    p = ref._prepare(f.rgb, f.depth, f.K, f.mesh, P0)
-    batch = torch_batch(p, P0)
+    batch, C = torch_batch(ref, f.rgb, f.depth, f.K, f.mesh, P0)
     with torch.no_grad():
         poses = model(batch, iters=8)["poses"]
-    assert_trajectory_matches(res.poses, poses)
+    assert_trajectory_matches(res.poses, poses, C)

@@ -83,11 +83,10 @@ def test_refine_loop_matches_torch(exported, frame):
     ref = PoseRefiner.from_onnx(folder)
     P0 = perturb_pose(T, 8, 0.008, np.random.default_rng(3))
     res = ref.refine(rgb, depth, K, pm, P0, iterations=8)
-    p = ref._prepare(rgb, depth, K, pm, P0)
-    batch = torch_batch(p, P0)
+    batch, C = torch_batch(ref, rgb, depth, K, pm, P0)
     with torch.no_grad():
         poses = model(batch, iters=8)["poses"]
-    assert_trajectory_matches(res.poses, poses)
+    assert_trajectory_matches(res.poses, poses, C)
     assert np.isfinite(res.pose).all() and res.status is scflow2.Status.OK
 
 

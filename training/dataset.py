@@ -22,6 +22,9 @@ from .registry import check_allowed
 from .sample import SampleConfig, make_sample
 
 
+MESH_CACHE_SIZE = 512  # prepared meshes (with BVH) kept per worker process
+
+
 @dataclass(frozen=True)
 class Curriculum:
     """Initial-pose noise scale: start -> 1 linearly over ramp_samples samples."""
@@ -51,6 +54,8 @@ class SyntheticPoseDataset(Dataset):
 
     def _mesh(self, k: int) -> tuple[PreparedMesh, np.ndarray]:
         e = self.entries[k]
+        if e.name not in self._cache and len(self._cache) >= MESH_CACHE_SIZE:
+            self._cache.pop(next(iter(self._cache)))  # oldest first: bounded memory per worker
         if e.name not in self._cache:
             pm = PreparedMesh(build_mesh(e), name=e.name, diameter=e.diameter_m)
             pts = np.asarray(pm.trimesh.sample(self.cfg.n_model_points, seed=0)) if _sample_has_seed() else \

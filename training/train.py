@@ -195,8 +195,9 @@ def main(argv=None) -> None:
             opt.zero_grad(set_to_none=True)
             loss.backward()
             gnorm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0))
-            if not math.isfinite(float(loss)):
-                print(f"non-finite loss at step {step}; skipping the update")
+            if not (math.isfinite(float(loss)) and math.isfinite(gnorm)):  # same decision on every DDP rank
+                tqdm.write(f"non-finite loss or gradient at step {step}; skipping the update")
+                opt.zero_grad(set_to_none=True)
                 continue
             opt.step()
             step += 1

@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 
 from .bop import BopDataset, BopEstimate, read_results_csv, write_results_csv
+from .errors import Scflow2Error
 from .geometry.se3 import nearest_rotation
 from .overlay import AFTER_BGR, BEFORE_BGR, draw_overlay
 from .refine.refiner import PoseRefiner
@@ -52,16 +53,21 @@ def refine_bop(refiner: PoseRefiner, dataset: Path, results: Path, out: Path, sp
             T[:3, :3] = nearest_rotation(T[:3, :3])  # CSV text precision
             poses.append(T)
         t_img = time.perf_counter()
-        res = refiner.refine_many(rgb, depth, K, [meshes[rows[k].obj_id] for k in idx], poses, iterations=iterations)
+        try:
+            res = refiner.refine_many(rgb, depth, K, [meshes[rows[k].obj_id] for k in idx], poses, iterations=iterations)
+            refined_poses = [r.pose for r in res]
+        except Scflow2Error as exc:  # one bad image keeps its input poses; the run goes on
+            sys.stderr.write(f"\nscene {scene} image {im}: {exc}; input poses kept\n")
+            refined_poses = poses
         dt = time.perf_counter() - t_img
-        for k, r in zip(idx, res):
+        for k, T in zip(idx, refined_poses):
             base = rows[k].time_s if rows[k].time_s >= 0 else 0.0
-            refined[k] = replace(rows[k], T_cam_obj=r.pose, time_s=base + dt)
+            refined[k] = replace(rows[k], T_cam_obj=T, time_s=base + dt)
         if overlay_dir is not None:
             overlay_dir.mkdir(parents=True, exist_ok=True)
             layers = []
-            for k, P0, r in zip(idx, poses, res):
-                layers += [(meshes[rows[k].obj_id], P0, BEFORE_BGR, "before"), (meshes[rows[k].obj_id], r.pose, AFTER_BGR, "after")]
+            for k, P0, T in zip(idx, poses, refined_poses):
+                layers += [(meshes[rows[k].obj_id], P0, BEFORE_BGR, "before"), (meshes[rows[k].obj_id], T, AFTER_BGR, "after")]
             img = draw_overlay(rgb, K, layers, title=f"scene {scene} image {im}: {len(idx)} estimates, {dt * 1000:.0f} ms")
             cv2.imwrite(str(overlay_dir / f"{scene:06d}_{im:06d}.png"), img)
         if not quiet:

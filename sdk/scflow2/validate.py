@@ -11,6 +11,7 @@ from .errors import InputError
 
 ROTATION_TOL = 1e-6
 MIN_DEPTH_M = 0.01  # an object closer than 1 cm to the camera centre is rejected
+MIN_MEDIAN_DEPTH_M = 0.05  # a depth image whose median valid depth is below 5 cm is mis-scaled
 
 
 def check_K(K, name: str = "K") -> np.ndarray:
@@ -28,8 +29,8 @@ def check_K(K, name: str = "K") -> np.ndarray:
             f"{name} has non-positive focal length (fx={K[0, 0]:g}, fy={K[1, 1]:g}); "
             "pass the OpenCV pinhole matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0."
         )
-    if not np.allclose(K[2], [0, 0, 1]) or abs(K[1, 0]) > 1e-9:
-        raise InputError(f"{name} must have last row [0, 0, 1] and K[1, 0] = 0, got {K.tolist()}.")
+    if not np.allclose(K[2], [0, 0, 1]) or abs(K[1, 0]) > 1e-9 or abs(K[0, 1]) > 1e-9:
+        raise InputError(f"{name} must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (no skew), got {K.tolist()}.")
     return K
 
 
@@ -112,5 +113,10 @@ def check_depth(depth, shape: tuple[int, int] | None = None, name: str = "depth"
         raise InputError(
             f"{name} looks like millimetres (median {median:.0f}); the SDK expects "
             "metres: pass depth_mm / 1000 (or depth_raw * depth_scale / 1000 for BOP data)."
+        )
+    if 0 < median < MIN_MEDIAN_DEPTH_M:
+        raise InputError(
+            f"{name} has a median valid depth of {median * 1000:.2f} mm; the SDK expects metres "
+            "(was a metric depth scaled by 1/1000 twice?)."
         )
     return depth

@@ -27,10 +27,10 @@ def build_pyramid(f_ren: torch.Tensor, f_real: torch.Tensor, levels: int) -> lis
 def lookup(pyramid: list[torch.Tensor], flow: torch.Tensor, radius: int) -> torch.Tensor:
     """pyramid: levels (B, N, h_l, w_l); flow: (B, 2, g, g) grid cells -> (B, L*(2r+1)^2, g, g)."""
     B, _, g, _ = flow.shape
-    ys, xs = torch.meshgrid(torch.arange(g, dtype=flow.dtype), torch.arange(g, dtype=flow.dtype), indexing="ij")
+    ys, xs = torch.meshgrid(torch.arange(g, dtype=flow.dtype, device=flow.device), torch.arange(g, dtype=flow.dtype, device=flow.device), indexing="ij")
     centre = torch.stack([xs, ys], 0)[None] + flow  # (B, 2, g, g) (x, y)
     centre = centre.permute(0, 2, 3, 1).reshape(B * g * g, 1, 1, 2)
-    d = torch.arange(-radius, radius + 1, dtype=flow.dtype)
+    d = torch.arange(-radius, radius + 1, dtype=flow.dtype, device=flow.device)
     dy, dx = torch.meshgrid(d, d, indexing="ij")
     delta = torch.stack([dx, dy], -1)[None]  # (1, k, k, 2)
     out = []

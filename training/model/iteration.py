@@ -28,7 +28,7 @@ MOTION_CLAMP = 50.0
 def grid_points(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     """depth: (B, 1, g, g) metres; K: (B, 3, 3) grid intrinsics -> (B, g*g, 3) camera points."""
     B, _, h, w = depth.shape
-    ys, xs = torch.meshgrid(torch.arange(h, dtype=depth.dtype), torch.arange(w, dtype=depth.dtype), indexing="ij")
+    ys, xs = torch.meshgrid(torch.arange(h, dtype=depth.dtype, device=depth.device), torch.arange(w, dtype=depth.dtype, device=depth.device), indexing="ij")
     x = (xs[None] - K[:, 0, 2, None, None]) / K[:, 0, 0, None, None]
     y = (ys[None] - K[:, 1, 2, None, None]) / K[:, 1, 1, None, None]
     d = depth[:, 0]
@@ -51,7 +51,7 @@ class Iteration(nn.Module):
     def motion_features(self, X1, induced_flow, field_R, field_t, real_depth, valid):
         """[flow, 10 twist, 10 dz], clamped; twist to first order: (t, vee(R - R^T) / 2)."""
         B, _, g, _ = induced_flow.shape
-        ys, xs = torch.meshgrid(torch.arange(g, dtype=X1.dtype), torch.arange(g, dtype=X1.dtype), indexing="ij")
+        ys, xs = torch.meshgrid(torch.arange(g, dtype=X1.dtype, device=X1.device), torch.arange(g, dtype=X1.dtype, device=X1.device), indexing="ij")
         coords1 = torch.stack([xs, ys], -1)[None] + induced_flow.permute(0, 2, 3, 1)
         obs = sample_grid(real_depth, coords1)
         Z1 = X1[..., 2].reshape(B, 1, g, g)

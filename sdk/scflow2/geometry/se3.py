@@ -175,9 +175,9 @@ def rot6d_to_matrix(r6: np.ndarray) -> np.ndarray:
     """r6: (..., 6) = [a, b] -> (..., 3, 3) R = [x, y, z] with x = a/|a|, z = x*b/|.|, y = z*x."""
     r6 = np.asarray(r6, dtype=np.float64)
     a, b = r6[..., :3], r6[..., 3:]
-    x = a / np.linalg.norm(a, axis=-1, keepdims=True)
+    x = a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-8)  # clamps as the torch twin does
     z = np.cross(x, b)
-    z = z / np.linalg.norm(z, axis=-1, keepdims=True)
+    z = z / np.maximum(np.linalg.norm(z, axis=-1, keepdims=True), 1e-8)
     y = np.cross(z, x)
     return np.stack([x, y, z], -1)
 

@@ -42,10 +42,6 @@ class Manifest(BaseModel):
     provenance: dict = {}
 
     @property
-    def dilate_frac(self) -> float:
-        return float(self.normalisation.get("input_mask_dilation_frac", 0.08))
-
-    @property
     def hidden_dim(self) -> int:
         return int(self.graphs["encoder"].outputs["h0"][1])
 
@@ -76,6 +72,14 @@ def load_manifest(folder: Path) -> Manifest:
     missing = [g for g in GRAPH_NAMES if g not in m.graphs]
     if missing:
         raise ModelLoadError(f"{path}: the manifest lists no graph for {missing}; re-export the model.")
+    from ..geometry.se3 import POSE_UPDATE_F
+    from .inputs import DILATE_FRAC
+
+    norm = m.normalisation
+    for key, ours in (("input_mask_dilation_frac", DILATE_FRAC), ("pose_update_f", POSE_UPDATE_F)):
+        if key in norm and abs(float(norm[key]) - ours) > 1e-9:
+            raise ModelLoadError(f"{path}: normalisation {key} = {norm[key]} but this SDK uses {ours}; "
+                                 "use the scflow2 version the model was exported with.")
     if m.crop_size % m.stride or m.crop_size // m.stride != m.grid:
         raise ModelLoadError(f"{path}: crop_size {m.crop_size}, stride {m.stride} and grid {m.grid} disagree.")
     return m

@@ -18,6 +18,7 @@ import trimesh
 
 from ..errors import InputError
 from ..geometry.camera import scale_intrinsics
+from ..geometry.se3 import make_pose, rotation_angle_deg, se3_inverse
 from ..render import Light, PreparedMesh, render
 from ..validate import check_depth, check_in_front, check_K, check_pose, check_rgb
 from .crop import crop_box_from_pose, warp_depth, warp_rgb
@@ -38,6 +39,7 @@ class Status(str, Enum):
     NOT_VISIBLE = "not_visible"  # the mesh renders to no grid cell at the initial pose
     NO_DEPTH = "no_depth"  # no valid depth inside the crop: refined from RGB only
     DIVERGED = "diverged"  # the refined pose was implausible (guard): initial pose returned
+    INVALID_POSE = "invalid_pose"  # the initial pose cannot be cropped (part behind the camera, < 4 px)
 
 
 @dataclass(frozen=True)
@@ -51,6 +53,14 @@ class RefinerConfig:
     guard: bool = True  # keep the initial pose when the refined one is implausible
     guard_max_shift_diameters: float = 1.0  # moved further than this x the object diameter
     guard_max_rotation_deg: float = 90.0
+
+    def __post_init__(self):
+        if not (0.5 <= self.rho <= 4.0):
+            raise InputError(f"RefinerConfig.rho must be in [0.5, 4] (crop side / object extent), got {self.rho}.")
+        if self.iterations is not None and not (isinstance(self.iterations, int) and 0 <= self.iterations <= MAX_ITERATIONS):
+            raise InputError(f"RefinerConfig.iterations must be None or an int in [0, {MAX_ITERATIONS}], got {self.iterations!r}.")
+        if self.guard_max_shift_diameters <= 0 or self.guard_max_rotation_deg <= 0:
+            raise InputError("RefinerConfig guard thresholds must be positive.")
 
 
 @dataclass(frozen=True)
@@ -67,6 +77,7 @@ class RefineResult:
     score: float
     chosen: str = "network"
     timings_ms: dict[str, float] = field(default_factory=dict)
+    message: str = ""  # why, when status is not OK
 
 
 @dataclass
@@ -83,6 +94,7 @@ class _Prepared:
     K_crop: np.ndarray
     depth_crop: np.ndarray  # observed depth in the crop, unmasked (polish and score mask themselves)
     status: Status
+    message: str = ""
 
 
 class PoseRefiner:
@@ -123,7 +135,10 @@ class PoseRefiner:
     def _prepare(self, rgb, depth, K, mesh: PreparedMesh, P0) -> _Prepared:
         """Crop from the initial pose, render once at P0, network inputs (section 2, steps 1-3)."""
         S, stride = self.manifest.crop_size, self.manifest.stride
-        box = crop_box_from_pose(mesh, K, P0, self.config.rho, S)
+        try:
+            box = crop_box_from_pose(mesh, K, P0, self.config.rho, S)
+        except InputError as exc:  # this object only: the others of refine_many go on
+            return _Prepared(P0, None, None, None, None, None, None, None, None, Status.INVALID_POSE, str(exc))
         K_crop = box.K_crop(K)
         K_grid = scale_intrinsics(K_crop, stride)
         ren = render(mesh, K_crop, P0, (S, S), light=Light(), background=0.5)
@@ -160,7 +175,11 @@ class PoseRefiner:
         P0s = [check_pose(p, f"poses[{i}]") for i, p in enumerate(poses)]
         for i, P in enumerate(P0s):
             check_in_front(P, f"poses[{i}]")
-        prepared_meshes = [self.prepare_mesh(m) for m in meshes]
+        # work on bounding-box-centred meshes (as in training); convert back at the end
+        centred = [self.prepare_mesh(m).centred for m in meshes]
+        prepared_meshes = [m for m, _ in centred]
+        to_centred = [make_pose(np.eye(3), c) for _, c in centred]  # T_obj_centred
+        P0s = [P @ C for P, C in zip(P0s, to_centred)]
         t["mesh"] = time.perf_counter()
         preps = [self._prepare(rgb, depth, K, m, P) for m, P in zip(prepared_meshes, P0s)]
         t["crop_render"] = time.perf_counter()
@@ -178,7 +197,9 @@ class PoseRefiner:
             timings = {"mesh_prepare": (t["mesh"] - t["start"]) * 1e3, "crop_render": (t["crop_render"] - t["mesh"]) * 1e3,
                        **{k: v * 1e3 for k, v in stage.items()}, **t_sel}
             timings["total"] = (time.perf_counter() - t["start"]) * 1e3
-            results.append(RefineResult(pose, P0s[i].copy(), traj, status, score, chosen, timings))
+            back = se3_inverse(to_centred[i])
+            results.append(RefineResult(pose @ back, P0s[i] @ back, [T @ back for T in traj], status, score, chosen,
+                                        timings, p.message))
         return results
 
     def _select(self, mesh: PreparedMesh, p: _Prepared, P0: np.ndarray, P_net: np.ndarray, status: Status):
@@ -187,7 +208,8 @@ class PoseRefiner:
         candidate, so the initial pose wins a tie). -> (pose, score, chosen, timings_ms)."""
         t0 = time.perf_counter()
         if status not in (Status.OK, Status.DIVERGED) or not self.config.select_by_score:
-            score = pose_score(mesh, p.K_crop, P_net, p.depth_crop).score if status is not Status.OUT_OF_IMAGE else 0.0
+            scorable = status not in (Status.OUT_OF_IMAGE, Status.INVALID_POSE)
+            score = pose_score(mesh, p.K_crop, P_net, p.depth_crop).score if scorable else 0.0
             return P_net, score, "network" if status is Status.OK else "initial", {"select_ms": (time.perf_counter() - t0) * 1e3}
         names, cands = ["initial", "network"], [P0, P_net]
         if status is Status.DIVERGED:  # the guard already reverted to P0
@@ -210,7 +232,7 @@ class PoseRefiner:
             return P0.copy(), Status.DIVERGED
         if self.config.guard and status in (Status.OK, Status.NO_DEPTH):
             shift = np.linalg.norm(P[:3, 3] - P0[:3, 3])
-            angle = np.degrees(np.arccos(np.clip((np.trace(P[:3, :3] @ P0[:3, :3].T) - 1) / 2, -1, 1)))
+            angle = rotation_angle_deg(P[:3, :3] @ P0[:3, :3].T)
             if shift > self.config.guard_max_shift_diameters * diameter or angle > self.config.guard_max_rotation_deg:
                 return P0.copy(), Status.DIVERGED
         return P.copy(), status
@@ -257,7 +279,8 @@ class PoseRefiner:
             stage["iterations"] += t3 - t2
 
     def _iterations(self, iterations: int | None) -> int:
-        n = iterations if iterations is not None else (self.config.iterations or self.manifest.default_iterations)
+        n = iterations if iterations is not None else (
+            self.config.iterations if self.config.iterations is not None else self.manifest.default_iterations)
         if not isinstance(n, (int, np.integer)) or not 0 <= n <= MAX_ITERATIONS:
             raise InputError(f"iterations must be an integer in [0, {MAX_ITERATIONS}], got {n!r}.")
         return int(n)

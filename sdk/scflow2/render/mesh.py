@@ -7,6 +7,7 @@ procedural textures (training data).
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -36,6 +37,18 @@ class Appearance:
     albedo_fn: AlbedoFn | None = None
 
 
+def _check_appearance(app: Appearance | None, n_vertices: int) -> None:
+    """Shapes and ranges of a user-given Appearance (colours are floats in [0, 1])."""
+    if app is None:
+        return
+    for name, arr, cols in (("vertex_colors", app.vertex_colors, 3), ("uv", app.uv, 2)):
+        if arr is not None and (np.ndim(arr) != 2 or np.shape(arr) != (n_vertices, cols)):
+            raise InputError(f"appearance.{name} must be ({n_vertices}, {cols}) (one row per vertex), got {np.shape(arr)}.")
+    for name, arr in (("vertex_colors", app.vertex_colors), ("texture", app.texture)):
+        if arr is not None and (np.nanmax(arr) > 1.0 or np.nanmin(arr) < 0.0):
+            raise InputError(f"appearance.{name} must be floats in [0, 1] (divide uint8 colours by 255).")
+
+
 def appearance_from_trimesh(mesh: trimesh.Trimesh) -> Appearance:
     """mesh: trimesh with optional visuals -> the Appearance it carries (grey if none)."""
     visual = mesh.visual
@@ -56,6 +69,7 @@ def appearance_from_trimesh(mesh: trimesh.Trimesh) -> Appearance:
 
 
 _DEVICE = None  # one Embree device for every scene of the process
+_DEVICE_LOCK = threading.Lock()
 
 
 class EmbreeBVH:
@@ -65,8 +79,9 @@ class EmbreeBVH:
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray):
         global _DEVICE
-        if _DEVICE is None:
-            _DEVICE = rtcore.EmbreeDevice()
+        with _DEVICE_LOCK:
+            if _DEVICE is None:
+                _DEVICE = rtcore.EmbreeDevice()
         self.origin = vertices.min(axis=0)
         self.scale = 100.0 / max(float(np.ptp(vertices, axis=0).max()), 1e-12)
         self.scene = rtcore_scene.EmbreeScene(_DEVICE)
@@ -122,6 +137,7 @@ class PreparedMesh:
         if extent <= 0:
             raise InputError("mesh is degenerate (all vertices coincide).")
         self.name = name or "mesh"
+        _check_appearance(appearance, len(vertices))
         self.vertices = vertices
         self.faces = faces
         self.appearance = appearance if appearance is not None else appearance_from_trimesh(mesh)
@@ -151,6 +167,19 @@ class PreparedMesh:
     def embree(self) -> "EmbreeBVH":
         """The Embree BVH (vertices shifted by `.origin`, scaled by `.scale`), built on first use."""
         return EmbreeBVH(self.vertices, self.faces)
+
+    @cached_property
+    def centred(self) -> tuple["PreparedMesh", np.ndarray]:
+        """(this mesh with its bounding-box centre c moved to the origin, c (3,) metres).
+
+        The network was trained on meshes centred this way (its XYZ maps and pose update pivot
+        on the object origin), so the refiner works on the centred copy; a pose of the copy
+        converts back with T_cam_obj = T_cam_centred @ translation(-c). No copy if c ~ 0."""
+        c = (self.vertices.min(0) + self.vertices.max(0)) / 2
+        if np.linalg.norm(c) <= 1e-6 * max(float(np.ptp(self.vertices, axis=0).max()), 1e-9):
+            return self, np.zeros(3)
+        mesh = trimesh.Trimesh(self.vertices - c, self.faces, process=False)
+        return PreparedMesh(mesh, appearance=self.appearance, name=self.name, diameter=self.diameter), c
 
     @cached_property
     def sample_points(self) -> np.ndarray:

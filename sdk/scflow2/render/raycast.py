@@ -4,8 +4,8 @@ Convention: rays go from the camera centre through integer pixel centres (see
 `geometry.camera`), directions K^-1 [u, v, 1] (unnormalised, so the ray parameter is the
 camera Z). Each mesh is intersected in its own object frame, so its BVH is built once and
 reused for every pose; a scene of several meshes keeps, per pixel, the nearest hit.
-Hit points are recomputed in float64 (Moller-Trumbore on the face Embree reports), so depth
-and xyz_obj are exact to float64 even though Embree itself works in float32.
+Depth is Embree's float32 ray parameter (relative error ~1e-7, i.e. < 0.1 um at 1 m);
+xyz_obj = origin + t * direction is formed in float64 from it.
 Shading: albedo * (ambient + diffuse * max(0, n.l)) + specular * max(0, r.v)^shininess, with
 the light direction l given in the camera frame (pointing from the surface to the light).
 """
@@ -76,18 +76,21 @@ def set_render_threads(n: int) -> None:
     """Cast rays on n threads (embreex releases the GIL; ~1.7x on 2 cores). Default 1, so
     that data-loader worker processes do not oversubscribe the CPU."""
     global _POOL, _THREADS
+    old = _POOL
+    _POOL = ThreadPoolExecutor(max(1, int(n))) if int(n) > 1 else None
     _THREADS = max(1, int(n))
-    _POOL = ThreadPoolExecutor(_THREADS) if _THREADS > 1 else None
+    if old is not None:
+        old.shutdown(wait=True)
 
 
 def _cast(scene, origins: np.ndarray, dirs: np.ndarray) -> dict[str, np.ndarray]:
     """Embree first-hit query, split over the render threads when there are enough rays."""
-    n = len(dirs)
+    n, pool = len(dirs), _POOL  # read the global once
     chunks = min(_THREADS, n // _MIN_RAYS_PER_THREAD)
-    if _POOL is None or chunks < 2:
+    if pool is None or chunks < 2:
         return scene.run(origins, dirs, output=1)
     bounds = np.linspace(0, n, chunks + 1).astype(int)
-    parts = [_POOL.submit(scene.run, origins[a:b], dirs[a:b], output=1) for a, b in zip(bounds[:-1], bounds[1:])]
+    parts = [pool.submit(scene.run, origins[a:b], dirs[a:b], output=1) for a, b in zip(bounds[:-1], bounds[1:])]
     results = [p.result() for p in parts]
     return {k: np.concatenate([r[k] for r in results]) for k in ("primID", "tfar", "u", "v", "Ng")}
 

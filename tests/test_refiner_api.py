@@ -1,0 +1,88 @@
+"""PoseRefiner API details: mesh origin independence, per-object statuses, config and input
+validation, manifest constants."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import trimesh
+
+import scflow2
+from scflow2 import InputError, ModelLoadError, PoseRefiner, RefinerConfig, Status
+from scflow2.demo import sample_frame
+from scflow2.geometry import make_pose
+from scflow2.render import Appearance, PreparedMesh
+
+
+@pytest.fixture(scope="module")
+def refiner():
+    return PoseRefiner.from_onnx(scflow2.default_model_dir())
+
+
+@pytest.fixture(scope="module")
+def frame():
+    return sample_frame(0)
+
+
+def test_result_does_not_depend_on_the_mesh_origin(refiner, frame):
+    """The same object with its origin moved 10 cm: the refined object placement is the same."""
+    off = np.array([0.1, -0.05, 0.02])
+    moved = PreparedMesh(trimesh.Trimesh(frame.mesh.vertices + off, frame.mesh.faces, process=False),
+                         appearance=frame.mesh.appearance)
+    C = make_pose(np.eye(3), -off)  # T_obj_moved: x_obj = x_moved - off
+    a = refiner.refine(frame.rgb, frame.depth, frame.K, frame.mesh, frame.T_init)
+    b = refiner.refine(frame.rgb, frame.depth, frame.K, moved, frame.T_init @ C)
+    np.testing.assert_allclose(b.pose @ np.linalg.inv(C), a.pose, atol=1e-6)
+    assert b.status is a.status
+
+
+def test_one_uncroppable_object_does_not_stop_the_others(refiner, frame):
+    straddling = frame.T_init.copy()
+    straddling[2, 3] = 0.05  # origin in front, but part of the mesh behind the camera
+    res = refiner.refine_many(frame.rgb, frame.depth, frame.K, [frame.mesh] * 2, [straddling, frame.T_init])
+    assert res[0].status is Status.INVALID_POSE and "behind" in res[0].message
+    np.testing.assert_array_equal(res[0].pose, straddling)
+    assert res[1].status is Status.OK
+
+
+@pytest.mark.parametrize("kw, match", [({"rho": 0.0}, "rho"), ({"iterations": -2}, "iterations"),
+                                       ({"guard_max_shift_diameters": 0}, "guard")])
+def test_config_is_validated(kw, match):
+    with pytest.raises(InputError, match=match):
+        RefinerConfig(**kw)
+
+
+def test_config_iterations_zero_means_zero(frame):
+    ref = PoseRefiner.from_onnx(scflow2.default_model_dir(), config=RefinerConfig(iterations=0, select_by_score=False))
+    res = ref.refine(frame.rgb, frame.depth, frame.K, frame.mesh, frame.T_init)
+    assert len(res.poses) == 1 and np.allclose(res.pose, frame.T_init)
+
+
+def test_depth_scaled_twice_and_skewed_K_are_rejected(refiner, frame):
+    with pytest.raises(InputError, match="twice"):
+        refiner.refine(frame.rgb, frame.depth / 1000, frame.K, frame.mesh, frame.T_init)
+    K = frame.K.copy()
+    K[0, 1] = 2.0
+    with pytest.raises(InputError, match="skew"):
+        refiner.refine(frame.rgb, frame.depth, K, frame.mesh, frame.T_init)
+
+
+def test_appearance_is_validated():
+    box = trimesh.creation.box(extents=(0.1, 0.1, 0.1))
+    with pytest.raises(InputError, match="one row per vertex"):
+        PreparedMesh(box, appearance=Appearance(vertex_colors=np.ones((3, 3))))
+    with pytest.raises(InputError, match="255"):
+        PreparedMesh(box, appearance=Appearance(vertex_colors=np.full((8, 3), 200.0)))
+
+
+def test_manifest_constants_must_match_the_sdk(tmp_path):
+    dst = tmp_path / "m"
+    shutil.copytree(scflow2.default_model_dir(), dst)
+    man = json.loads((dst / "manifest.json").read_text())
+    man["normalisation"]["pose_update_f"] = 5.0
+    (dst / "manifest.json").write_text(json.dumps(man))
+    with pytest.raises(ModelLoadError, match="pose_update_f"):
+        PoseRefiner.from_onnx(dst)
