@@ -15,6 +15,9 @@ from ..errors import ModelLoadError
 from .manifest import GRAPH_NAMES, Manifest
 
 
+DEFAULT_THREADS = 1  # measured fastest on the 2-core target (2 threads: 102 vs 60 ms a refine)
+
+
 @dataclass(frozen=True)
 class EncoderOut:
     corr: tuple[np.ndarray, np.ndarray, np.ndarray]
@@ -45,9 +48,8 @@ def _session(path: Path, spec, providers, threads: int | None, opt_level) -> ort
         raise ModelLoadError(f"graph file {path} does not match the manifest's sha256 (truncated or replaced?); re-export.")
     so = ort.SessionOptions()
     so.graph_optimization_level = opt_level
-    if threads:
-        so.intra_op_num_threads = threads
-        so.inter_op_num_threads = 1
+    so.intra_op_num_threads = threads or DEFAULT_THREADS
+    so.inter_op_num_threads = 1
     try:
         sess = ort.InferenceSession(data, so, providers=providers)
     except Exception as exc:  # onnxruntime raises several types for corrupt graphs

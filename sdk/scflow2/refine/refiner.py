@@ -109,7 +109,9 @@ class PoseRefiner:
 
     @classmethod
     def from_onnx(cls, folder, providers=None, threads: int | None = None, config: RefinerConfig = RefinerConfig()):
-        """folder: a model folder (manifest.json + three graphs). Raises ModelLoadError."""
+        """folder: a model folder (manifest.json + three graphs); threads: onnxruntime intra-op
+        threads (default 1: fastest measured on 2 cores); providers: onnxruntime providers.
+        Raises ModelLoadError."""
         manifest = load_manifest(Path(folder))
         return cls(folder, Graphs(Path(folder), manifest, providers, threads), manifest, config)
 
