@@ -23,7 +23,7 @@ from ..render import Light, PreparedMesh, render
 from ..validate import check_depth, check_in_front, check_K, check_pose, check_rgb
 from .crop import crop_box_from_pose, warp_depth, warp_rgb
 from .graphs import Graphs
-from .induced_flow import pose_induced_flow
+from .induced_flow import pose_induced_flow, reference_projection
 from .inputs import crop_inputs, grid_depth_from_crop
 from .manifest import load_manifest
 from .polish import PolishConfig, PolishStatus, polish_pose
@@ -255,10 +255,11 @@ class PoseRefiner:
                  "corr0": enc.corr[0], "corr1": enc.corr[1], "corr2": enc.corr[2], "inp": enc.inp}
         h, ae = enc.h0, np.zeros((B, self.manifest.ae_dim, g, g), np.float32)
         lookup = np.zeros((B, 2, g, g), np.float32)
+        uv0 = [reference_projection(p.grid_xyz, p.K_grid, p.P0) for p in preps]  # constant over iterations
         for _ in range(n_iter):
             t1 = time.perf_counter()
             # F_{k-1}: pose-induced flow of the P0-visible surface; T_{k-1} = P_{k-1} P0^-1
-            induced = stack([pose_induced_flow(p.grid_xyz, p.grid_mask, p.K_grid, p.P0, P[b]).transpose(2, 0, 1)
+            induced = stack([pose_induced_flow(p.grid_xyz, p.grid_mask, p.K_grid, p.P0, P[b], uv0[b]).transpose(2, 0, 1)
                              for b, p in enumerate(preps)])
             if self.manifest.shape_constraint:
                 lookup = induced
