@@ -22,11 +22,14 @@ def _median_ms(fn, repeats: int) -> float:
 
 
 def bench_render(faces: int = 100_000, repeats: int = 30, threads: int = 1) -> dict[str, float]:
-    """Median render time (ms) of a ~`faces`-face sphere-like mesh filling a 128^2 crop and a
-    640x480 frame, on however many threads numpy/embree use (embreex is single-threaded)."""
+    """Median render time (ms) of a bumpy sphere of at least `faces` faces filling a 128^2
+    crop and seen in a 640x480 frame: with shading (RGB + geometry, the refiner's crop render)
+    and geometry only (shade=False: polish, score, grid renders). Rays are cast on `threads`
+    threads (embreex itself is single-threaded)."""
     set_render_threads(threads)
-    sub = int(np.clip(np.round(np.log(faces / 20) / np.log(4)), 1, 8))
-    mesh = trimesh.creation.icosphere(subdivisions=sub, radius=0.08)
+    n = int(np.sqrt(max(faces, 8) / 4))
+    while len((mesh := trimesh.creation.uv_sphere(radius=0.08, count=[n, n])).faces) < faces:
+        n += 1
     rng = np.random.default_rng(0)
     verts = mesh.vertices * (1 + 0.15 * np.sin(5 * mesh.vertices[:, :1] / 0.08))
     pm = PreparedMesh(trimesh.Trimesh(verts, mesh.faces, process=False))
@@ -39,6 +42,8 @@ def bench_render(faces: int = 100_000, repeats: int = 30, threads: int = 1) -> d
         "threads": float(threads),
         "crop_128_ms": _median_ms(lambda: render(pm, K_crop, T, (128, 128)), repeats),
         "full_640x480_ms": _median_ms(lambda: render(pm, K_full, T, (480, 640)), repeats),
+        "crop_128_geometry_ms": _median_ms(lambda: render(pm, K_crop, T, (128, 128), shade=False), repeats),
+        "full_640x480_geometry_ms": _median_ms(lambda: render(pm, K_full, T, (480, 640), shade=False), repeats),
     }
 
 

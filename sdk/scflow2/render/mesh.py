@@ -196,6 +196,13 @@ class PreparedMesh:
         return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
 
     @cached_property
+    def bounding_sphere(self) -> tuple[np.ndarray, float]:
+        """(centre (3,), radius) metres, object frame: centred on the bounding box, radius
+        the farthest vertex (encloses the mesh; not the minimal sphere)."""
+        c = (self.vertices.min(0) + self.vertices.max(0)) / 2
+        return c, float(np.sqrt(((self.vertices - c) ** 2).sum(1).max()))
+
+    @cached_property
     def diameter(self) -> float:
         """Max distance between two vertices, metres (over the convex hull's vertices)."""
         try:

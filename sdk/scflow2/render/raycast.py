@@ -18,7 +18,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ..geometry.camera import pixel_rays, project
+from ..geometry.camera import project
 from ..geometry.se3 import se3_act
 from ..validate import check_image_size, check_K, check_pose
 from .mesh import Appearance, PreparedMesh, as_prepared
@@ -39,14 +39,14 @@ class Light:
 class RenderResult:
     """Per-pixel outputs of one render, all (H, W[, C]).
 
-    rgb: float32 in [0, 1]; depth: float32 camera Z metres, 0 = background; mask: bool;
+    rgb: float32 in [0, 1] (None when rendered with shade=False); depth: float32 camera Z metres, 0 = background; mask: bool;
     xyz_obj: float64 object-frame hit point of the mesh that was hit (0 on background);
     normals_cam: float32 unit normals facing the camera (0 on background);
     face_id: int32 face index (-1 on background); instance: int16 index of the mesh in the
     scene (-1 on background).
     """
 
-    rgb: np.ndarray
+    rgb: np.ndarray | None
     depth: np.ndarray
     mask: np.ndarray
     xyz_obj: np.ndarray
@@ -55,15 +55,35 @@ class RenderResult:
     instance: np.ndarray = field(repr=False)
 
 
+def _sphere_window(K: np.ndarray, c: np.ndarray, r: float):
+    """Pixel box (u0, u1, v0, v1) (float) bounding the projection of a sphere (centre c,
+    camera frame, radius r; needs c_z > r): per axis, the two tangent planes through the camera
+    centre, x = (X Z +- r sqrt(X^2 + Z^2 - r^2)) / (Z^2 - r^2). K has no skew (check_K)."""
+    X, Y, Z = c
+    d = Z * Z - r * r
+    ax = np.sqrt(max(X * X + Z * Z - r * r, 0.0))
+    ay = np.sqrt(max(Y * Y + Z * Z - r * r, 0.0))
+    xs = np.array([X * Z - r * ax, X * Z + r * ax]) / d
+    ys = np.array([Y * Z - r * ay, Y * Z + r * ay]) / d
+    return K[0, 0] * xs[0] + K[0, 2], K[0, 0] * xs[1] + K[0, 2], K[1, 1] * ys[0] + K[1, 2], K[1, 1] * ys[1] + K[1, 2]
+
+
 def _ray_window(mesh: PreparedMesh, K: np.ndarray, T_cam_obj: np.ndarray, h: int, w: int):
-    """Pixel rectangle (u0, u1, v0, v1) that can contain the mesh, or the whole image when the
-    box straddles the camera plane."""
+    """Pixel rectangle (u0, u1, v0, v1) that can contain the mesh: the projected bounding box
+    corners, intersected with the projected bounding sphere (tighter for round or rotated
+    shapes); the whole image when the box straddles the camera plane."""
     corners = se3_act(T_cam_obj, mesh.bbox_corners)
     if np.any(corners[:, 2] <= 1e-6):
         return 0, w, 0, h
     uv = project(K, corners)
-    u0, v0 = np.floor(uv.min(0) - 1).astype(int)
-    u1, v1 = np.ceil(uv.max(0) + 2).astype(int)
+    lo, hi = uv.min(0), uv.max(0)
+    centre, radius = mesh.bounding_sphere
+    c = T_cam_obj[:3, :3] @ centre + T_cam_obj[:3, 3]
+    if c[2] > radius * 1.001:
+        su0, su1, sv0, sv1 = _sphere_window(K, c, radius)
+        lo, hi = np.maximum(lo, [su0, sv0]), np.minimum(hi, [su1, sv1])
+    u0, v0 = np.floor(lo - 1).astype(int)
+    u1, v1 = np.ceil(hi + 2).astype(int)
     return max(u0, 0), min(u1, w), max(v0, 0), min(v1, h)
 
 
@@ -109,7 +129,7 @@ def _intersect(mesh: PreparedMesh, T_cam_obj: np.ndarray, rays_cam: np.ndarray):
     d = dirs[hit]
     bary = np.stack([out["u"][hit], out["v"][hit]], 1).astype(np.float64)
     ng = out["Ng"][hit].astype(np.float64)  # geometric normal (scaling is uniform: direction kept)
-    ng /= np.maximum(np.linalg.norm(ng, axis=1, keepdims=True), 1e-300)
+    ng /= np.sqrt(np.maximum(np.einsum("ij,ij->i", ng, ng), 1e-300))[:, None]
     return hit, tt, out["primID"][hit].astype(np.int64), bary, origin + tt[:, None] * d, d, ng
 
 
@@ -130,65 +150,85 @@ def _albedo(app: Appearance, mesh: PreparedMesh, face, bary, x_obj, n_obj) -> np
     return (app.vertex_colors[tri] * w).sum(1)
 
 
+def _window_rays(K: np.ndarray, u0: int, u1: int, v0: int, v1: int) -> np.ndarray:
+    """(N, 3) directions K^-1 [u, v, 1] of the pixels of a window, row-major (K: no skew)."""
+    nu, nv = u1 - u0, v1 - v0
+    out = np.empty((nv, nu, 3))
+    out[..., 0] = ((np.arange(u0, u1, dtype=np.float64) - K[0, 2]) / K[0, 0])[None]
+    out[..., 1] = ((np.arange(v0, v1, dtype=np.float64) - K[1, 2]) / K[1, 1])[:, None]
+    out[..., 2] = 1.0
+    return out.reshape(-1, 3)
+
+
+def _shade(light: Light, app: Appearance, mesh: PreparedMesh, face, bary, x_obj, n_obj, n_cam, view_dirs) -> np.ndarray:
+    """-> (M, 3) float32 shaded colours in [0, 1] (module docstring); view_dirs: camera-frame
+    ray directions of the hits."""
+    l_cam = np.asarray(light.direction, np.float64)
+    l_cam = l_cam / np.linalg.norm(l_cam)
+    albedo = _albedo(app, mesh, face, bary, x_obj, n_obj)
+    ndotl = np.clip(n_cam @ l_cam, 0, None)
+    out = albedo * (light.ambient + light.diffuse * ndotl)[:, None]
+    if light.specular > 0:
+        view = -view_dirs / np.linalg.norm(view_dirs, axis=1, keepdims=True)
+        refl = 2 * ndotl[:, None] * n_cam - l_cam
+        spec = np.clip(np.einsum("ij,ij->i", refl, view), 0, None) ** light.shininess
+        out = out + light.specular * spec[:, None]
+    return np.clip(out, 0, 1)
+
+
 def render_scene(
     items: Sequence[tuple[PreparedMesh, np.ndarray] | tuple[PreparedMesh, np.ndarray, Appearance]],
     K: np.ndarray,
     size: tuple[int, int],
     light: Light = Light(),
     background: float | tuple[float, float, float] = 0.5,
+    shade: bool = True,
 ) -> RenderResult:
     """Render several meshes together (nearest hit wins).
 
     items: sequence of (PreparedMesh, T_cam_obj (4, 4) float64 metres[, Appearance]); the
     optional Appearance overrides the mesh's own (same BVH, other colours); K: (3, 3);
-    size: (H, W) pixels; background: grey level or RGB in [0, 1].
+    size: (H, W) pixels; background: grey level or RGB in [0, 1]; shade: False skips the
+    colours (rgb is None) when only geometry is needed (depth polish, scoring, flow grids).
+    Rays are cast only inside the projected bounding box of each mesh.
     Raises InputError on a bad K, pose or size (checks cost microseconds).
     """
     K = check_K(K)
     h, w = check_image_size(size)
     items = [(as_prepared(it[0]), check_pose(it[1], f"items[{i}] pose"), it[2] if len(it) > 2 else None)
              for i, it in enumerate(items)]
-    rays = pixel_rays(K, h, w)
-    best_t = np.full((h, w), np.inf)
+    depth = np.zeros((h, w), np.float32)
     face_id = np.full((h, w), -1, np.int32)
     instance = np.full((h, w), -1, np.int16)
     xyz_obj = np.zeros((h, w, 3))
     normals = np.zeros((h, w, 3), np.float32)
-    rgb = np.empty((h, w, 3), np.float32)
-    rgb[:] = background
-    l_cam = np.asarray(light.direction, np.float64)
-    l_cam = l_cam / np.linalg.norm(l_cam)
+    rgb = None
+    if shade:
+        rgb = np.empty((h, w, 3), np.float32)
+        rgb[:] = background
     for k, (mesh, T_cam_obj, appearance) in enumerate(items):
         u0, u1, v0, v1 = _ray_window(mesh, K, T_cam_obj, h, w)
         if u1 <= u0 or v1 <= v0:
             continue
-        sub = rays[v0:v1, u0:u1].reshape(-1, 3)
+        sub = _window_rays(K, u0, u1, v0, v1)
         hit, t, face, bary, x_obj, d_obj, n_obj = _intersect(mesh, T_cam_obj, sub)
         rows, cols = np.divmod(hit, u1 - u0)
-        rows, cols = rows + v0, cols + u0
+        flat = (rows + v0) * w + cols + u0
         if k > 0:  # several meshes: keep the nearest hit per pixel
-            nearer = t < best_t[rows, cols]
-            rows, cols, t, face, bary, x_obj, d_obj, n_obj = (
-                a[nearer] for a in (rows, cols, t, face, bary, x_obj, d_obj, n_obj))
+            z = depth.ravel()[flat]
+            nearer = (z == 0) | (t < z)
+            flat, t, face, bary, x_obj, d_obj, n_obj = (a[nearer] for a in (flat, t, face, bary, x_obj, d_obj, n_obj))
         n_obj = np.where((np.einsum("ij,ij->i", n_obj, d_obj) > 0)[:, None], -n_obj, n_obj)
         n_cam = n_obj @ T_cam_obj[:3, :3].T
-        albedo = _albedo(appearance or mesh.appearance, mesh, face, bary, x_obj, n_obj)
-        ndotl = np.clip(n_cam @ l_cam, 0, None)
-        shade = albedo * (light.ambient + light.diffuse * ndotl)[:, None]
-        if light.specular > 0:
-            view = -rays[rows, cols]
-            view /= np.linalg.norm(view, axis=1, keepdims=True)
-            refl = 2 * ndotl[:, None] * n_cam - l_cam
-            spec = np.clip(np.einsum("ij,ij->i", refl, view), 0, None) ** light.shininess
-            shade = shade + light.specular * spec[:, None]
-        best_t[rows, cols] = t
-        face_id[rows, cols] = face
-        instance[rows, cols] = k
-        xyz_obj[rows, cols] = x_obj
-        normals[rows, cols] = n_cam
-        rgb[rows, cols] = np.clip(shade, 0, 1)
+        depth.ravel()[flat] = t
+        face_id.ravel()[flat] = face
+        instance.ravel()[flat] = k
+        xyz_obj.reshape(-1, 3)[flat] = x_obj
+        normals.reshape(-1, 3)[flat] = n_cam
+        if shade:
+            rgb.reshape(-1, 3)[flat] = _shade(light, appearance or mesh.appearance, mesh, face, bary, x_obj, n_obj, n_cam,
+                                     d_obj @ T_cam_obj[:3, :3].T if light.specular > 0 else None)
     mask = instance >= 0
-    depth = np.where(mask, best_t, 0.0).astype(np.float32)
     return RenderResult(rgb, depth, mask, xyz_obj, normals, face_id, instance)
 
 
@@ -199,6 +239,8 @@ def render(
     size: tuple[int, int],
     light: Light = Light(),
     background: float | tuple[float, float, float] = 0.5,
+    shade: bool = True,
 ) -> RenderResult:
-    """Render one mesh. mesh: PreparedMesh; K: (3, 3); T_cam_obj: (4, 4) metres; size: (H, W)."""
-    return render_scene([(mesh, T_cam_obj)], K, size, light, background)
+    """Render one mesh. mesh: PreparedMesh; K: (3, 3); T_cam_obj: (4, 4) metres; size: (H, W);
+    shade: False = geometry only (rgb None)."""
+    return render_scene([(mesh, T_cam_obj)], K, size, light, background, shade)
