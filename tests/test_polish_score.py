@@ -24,7 +24,7 @@ from scflow2.geometry import make_pose, perturb_pose, random_rotation, se3_act
 from scflow2.refine.crop import crop_box_from_pose, warp_depth
 from scflow2.refine.polish import PolishConfig, PolishStatus, polish_pose
 from scflow2.refine.score import pose_score
-from scflow2.render import PreparedMesh, render, render_scene
+from scflow2.render import PreparedMesh, render, render_scene, render_strided, subsample
 
 K_VGA = np.array([[572.4, 0.0, 325.3], [0.0, 573.6, 242.0], [0.0, 0.0, 1.0]])
 SIZE = (480, 640)
@@ -314,6 +314,28 @@ def test_polish_then_score_never_worse():
         s1 = pose_score(fr.mesh, K_crop, res.pose, depth_crop).score
         assert s1 > s0
 
+
+
+def test_shared_renders_give_identical_results():
+    """The refiner reuses renders (the crop render at P0 subsampled for the initial pose's
+    score; the score's render as the polish's first model): exactly what fresh renders give."""
+    rng = np.random.default_rng(41)
+    fr = make_frame(mesh("l_shape"), rng, noise_m=0.001)
+    T0 = perturb_pose(fr.T_gt, 5.0, 0.005, rng)
+    K_crop, depth_crop = crop_for(fr, T0)
+    full = render(fr.mesh, K_crop, T0, depth_crop.shape)
+    strided = render_strided(fr.mesh, K_crop, T0, depth_crop.shape, 2)
+    sub = subsample(full, 2)
+    assert strided.rgb is None and sub.depth.shape == strided.depth.shape == (CROP // 2, CROP // 2)
+    np.testing.assert_array_equal(sub.mask, strided.mask)
+    np.testing.assert_allclose(sub.depth, strided.depth, rtol=1e-6)
+    assert pose_score(fr.mesh, K_crop, T0, depth_crop, ren=sub).score == pytest.approx(
+        pose_score(fr.mesh, K_crop, T0, depth_crop).score, abs=1e-9)
+    a = polish_pose(fr.mesh, K_crop, T0, depth_crop, ren=strided)
+    b = polish_pose(fr.mesh, K_crop, T0, depth_crop)
+    np.testing.assert_array_equal(a.pose, b.pose)
+    with pytest.raises(ValueError, match="stride"):
+        pose_score(fr.mesh, K_crop, T0, depth_crop, ren=full)
 
 # -- measurements (not collected by pytest) ------------------------------------------------
 

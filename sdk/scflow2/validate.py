@@ -104,8 +104,9 @@ def check_depth(depth, shape: tuple[int, int] | None = None, name: str = "depth"
         raise InputError(f"{name} has shape {depth.shape} but rgb is {tuple(shape)}; register them.")
     if not np.issubdtype(depth.dtype, np.number):
         raise InputError(f"{name} must be numeric, got dtype {depth.dtype}.")
-    depth = depth.astype(np.float32)
-    depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
+    depth = np.array(depth, dtype=np.float32)  # a copy: the caller's array is never changed
+    with np.errstate(invalid="ignore"):
+        np.copyto(depth, 0.0, where=~((depth > 0) & (depth < np.inf)))  # NaN, inf, <= 0 -> invalid
     sub = depth[::4, ::4]  # the units check needs a robust statistic, not every pixel
     valid = sub[sub > 0]
     median = float(np.median(valid)) if valid.size else 0.0

@@ -49,7 +49,7 @@ import numpy as np
 from ..errors import InputError
 from ..geometry.camera import project
 from ..geometry.se3 import se3_act, se3_exp
-from ..render import PreparedMesh, render
+from ..render import PreparedMesh, RenderResult, render_strided
 
 MAX_STEPS = 20
 KERNELS = ("tukey", "huber")
@@ -148,14 +148,14 @@ class _Model:
 
 
 def _render_model(mesh: PreparedMesh, K_crop: np.ndarray, T: np.ndarray, shape: tuple[int, int],
-                  cfg: PolishConfig) -> _Model:
+                  cfg: PolishConfig, ren: RenderResult | None = None) -> _Model:
     """Render on every render_stride-th crop pixel: render pixel (j, i) is crop pixel
-    (s j, s i) exactly (K_s = diag(1/s, 1/s, 1) K_crop), so at the render pose each model point
-    projects onto a crop pixel centre (no half-pixel bias in the association)."""
+    (s j, s i) exactly (render_strided), so at the render pose each model point projects onto a
+    crop pixel centre (no half-pixel bias in the association). ren: that render, if made."""
     s = int(cfg.render_stride)
     h, w = shape
-    K_s = np.diag([1.0 / s, 1.0 / s, 1.0]) @ K_crop if s > 1 else K_crop
-    ren = render(mesh, K_s, T, ((h + s - 1) // s, (w + s - 1) // s))
+    if ren is None:
+        ren = render_strided(mesh, K_crop, T, shape, s)
     m = ren.mask
     pts = np.ascontiguousarray(ren.xyz_obj[m])
     nrm = ren.normals_cam[m].astype(np.float64) @ T[:3, :3]  # R^T n for row vectors
@@ -216,8 +216,15 @@ def _associate(model: _Model, T: np.ndarray, K: np.ndarray, K_inv: np.ndarray, d
     return x[idx], model.nrm_obj[idx] @ R.T, x_obs
 
 
+def _median(x: np.ndarray) -> float:
+    """Median (upper middle element for even sizes) by one partition: np.median's overhead is
+    several times the work at these sizes."""
+    k = len(x) // 2
+    return float(np.partition(x, k)[k])
+
+
 def _weights(r: np.ndarray, cfg: PolishConfig) -> np.ndarray:
-    sigma = max(cfg.noise_floor_m, 1.4826 * float(np.median(np.abs(r - np.median(r)))))
+    sigma = max(cfg.noise_floor_m, 1.4826 * _median(np.abs(r - _median(r))))
     if cfg.kernel == "tukey":
         c = _TUKEY_C * sigma
         q = np.clip(1.0 - (r / c) ** 2, 0.0, None)
@@ -245,13 +252,16 @@ def polish_pose(
     T_cam_obj: np.ndarray,
     depth_crop: np.ndarray,
     cfg: PolishConfig = PolishConfig(),
+    ren: RenderResult | None = None,
 ) -> PolishResult:
     """Robust point-to-plane alignment of the model's visible surface to the observed depth.
 
     mesh: PreparedMesh (metres); K_crop: (3, 3) intrinsics of the crop (CropBox.K_crop(K));
     T_cam_obj: (4, 4) float64 pose to polish; depth_crop: (S, S) float32 observed depth in
     metres, 0 = invalid, cropped with the same box (crop.warp_depth; masking it with the
-    dilated render mask first is allowed, not required); cfg: PolishConfig.
+    dilated render mask first is allowed, not required); cfg: PolishConfig; ren: the render
+    of T_cam_obj at cfg.render_stride (`render_strided`) when already made (it counts as one
+    of the max_renders).
     Returns PolishResult (never NaN; on any failure the input pose, flagged).
     Inside the package: inputs are trusted to be finite (K, pose checked at the public call).
     """
@@ -270,7 +280,10 @@ def polish_pose(
     radius = max(mesh.diameter / 2, 1e-4)
     centre = mesh.bbox_corners.mean(0)
     gate0 = max(cfg.gate_start_m, cfg.gate_start_frac * mesh.diameter)
-    model = _render_model(mesh, K, T0, (h, w), cfg)
+    st = int(cfg.render_stride)
+    if ren is not None and ren.depth.shape != ((h + st - 1) // st, (w + st - 1) // st):
+        ren = None  # another stride: render here
+    model = _render_model(mesh, K, T0, (h, w), cfg, ren)
     renders = 1
     if len(model.pts_obj) < cfg.min_inliers:
         return PolishResult(T0, 0, 0.0, float("inf"), renders, PolishStatus.NOT_VISIBLE)
@@ -319,11 +332,11 @@ def polish_pose(
         if size > gate:
             xi *= gate / size
         xi[3:] /= radius
-        C = np.eye(4)
-        C[:3, 3] = c
-        Ci = np.eye(4)
-        Ci[:3, 3] = -c
-        T = C @ se3_exp(xi) @ Ci @ T
+        E = se3_exp(xi)  # T <- C E C^-1 T: x -> c + dR (x - c) + dt
+        T_new = np.eye(4)
+        T_new[:3, :3] = E[:3, :3] @ T[:3, :3]
+        T_new[:3, 3] = E[:3, :3] @ (T[:3, 3] - c) + c + E[:3, 3]
+        T = T_new
         steps_run += 1
         if size < cfg.min_step_m:
             break

@@ -19,7 +19,7 @@ import trimesh
 from ..errors import InputError
 from ..geometry.camera import scale_intrinsics
 from ..geometry.se3 import make_pose, rotation_angle_deg, se3_inverse
-from ..render import Light, PreparedMesh, render
+from ..render import Light, PreparedMesh, RenderResult, render, render_strided, subsample
 from ..validate import check_depth, check_in_front, check_K, check_pose, check_rgb
 from .crop import crop_box_from_pose, warp_depth, warp_rgb
 from .graphs import Graphs
@@ -31,6 +31,7 @@ from .pose_update import POSE_UPDATE_MODES, compose_pose, relative_field
 from .score import pose_score
 
 MAX_ITERATIONS = 32
+SCORE_STRIDE = 2  # pose_score renders every 2nd crop pixel (the polish's default stride too)
 
 
 class Status(str, Enum):
@@ -93,6 +94,7 @@ class _Prepared:
     K_grid: np.ndarray
     K_crop: np.ndarray
     depth_crop: np.ndarray  # observed depth in the crop, unmasked (polish and score mask themselves)
+    ren: RenderResult | None  # the crop render at P0 (reused by the score of the initial pose)
     status: Status
     message: str = ""
 
@@ -140,11 +142,11 @@ class PoseRefiner:
         try:
             box = crop_box_from_pose(mesh, K, P0, self.config.rho, S)
         except InputError as exc:  # this object only: the others of refine_many go on
-            return _Prepared(P0, None, None, None, None, None, None, None, None, Status.INVALID_POSE, str(exc))
+            return _Prepared(P0, None, None, None, None, None, None, None, None, None, Status.INVALID_POSE, str(exc))
         K_crop = box.K_crop(K)
         K_grid = scale_intrinsics(K_crop, stride)
         ren = render(mesh, K_crop, P0, (S, S), light=Light(), background=0.5)
-        grid = render(mesh, K_grid, P0, (S // stride, S // stride))
+        grid = render(mesh, K_grid, P0, (S // stride, S // stride), shade=False)
         status = Status.OK
         if not box.overlaps(*rgb.shape[:2]):
             status = Status.OUT_OF_IMAGE
@@ -156,7 +158,7 @@ class PoseRefiner:
         if status is Status.OK and not np.any(inp.real_depth_masked > 0):
             status = Status.NO_DEPTH
         return _Prepared(P0, inp, grid.xyz_obj, grid.mask, grid.depth, grid_depth_from_crop(inp.real_depth_masked, stride),
-                         K_grid, K_crop, depth_crop, status)
+                         K_grid, K_crop, depth_crop, ren, status)
 
     # -- the loop -----------------------------------------------------------------------
     def refine(self, rgb, depth, K, mesh, pose, *, iterations: int | None = None) -> RefineResult:
@@ -207,23 +209,27 @@ class PoseRefiner:
     def _select(self, mesh: PreparedMesh, p: _Prepared, P0: np.ndarray, P_net: np.ndarray, status: Status):
         """Section 2, step 7: score the initial and the network pose against the observed depth,
         polish the better one, and return the best-scoring of the three (ties keep the earlier
-        candidate, so the initial pose wins a tie). -> (pose, score, chosen, timings_ms)."""
+        candidate, so the initial pose wins a tie). Renders are shared: the initial pose's score
+        reads the crop render made before the loop, the polish starts from the render its
+        candidate was scored with. -> (pose, score, chosen, timings_ms)."""
         t0 = time.perf_counter()
+        s, shape = SCORE_STRIDE, p.depth_crop.shape if p.depth_crop is not None else None
         if status not in (Status.OK, Status.DIVERGED) or not self.config.select_by_score:
             scorable = status not in (Status.OUT_OF_IMAGE, Status.INVALID_POSE)
-            score = pose_score(mesh, p.K_crop, P_net, p.depth_crop).score if scorable else 0.0
+            score = pose_score(mesh, p.K_crop, P_net, p.depth_crop, stride=s).score if scorable else 0.0
             return P_net, score, "network" if status is Status.OK else "initial", {"select_ms": (time.perf_counter() - t0) * 1e3}
-        names, cands = ["initial", "network"], [P0, P_net]
-        if status is Status.DIVERGED:  # the guard already reverted to P0
-            names, cands = ["initial"], [P0]
-        scores = [pose_score(mesh, p.K_crop, T, p.depth_crop).score for T in cands]
+        names, cands, renders = ["initial"], [P0], [subsample(p.ren, s)]
+        if status is not Status.DIVERGED:  # (the guard already reverted to P0)
+            names, cands, renders = names + ["network"], cands + [P_net], renders + [render_strided(mesh, p.K_crop, P_net, shape, s)]
+        scores = [pose_score(mesh, p.K_crop, T, p.depth_crop, stride=s, ren=r).score for T, r in zip(cands, renders)]
         j = int(np.argmax(scores))
         t1 = time.perf_counter()
-        pol = polish_pose(mesh, p.K_crop, cands[j], p.depth_crop, self.config.polish)
+        cfg = self.config.polish
+        pol = polish_pose(mesh, p.K_crop, cands[j], p.depth_crop, cfg, ren=renders[j] if cfg.render_stride == s else None)
         if pol.status is PolishStatus.OK:
-            s = pose_score(mesh, p.K_crop, pol.pose, p.depth_crop).score
-            if s > scores[j]:
-                names, cands, scores, j = names + ["polished"], cands + [pol.pose], scores + [s], len(cands)
+            sc = pose_score(mesh, p.K_crop, pol.pose, p.depth_crop, stride=s).score
+            if sc > scores[j]:
+                names, cands, scores, j = names + ["polished"], cands + [pol.pose], scores + [sc], len(cands)
         t2 = time.perf_counter()
         return cands[j].copy(), float(scores[j]), names[j], {"score_ms": (t1 - t0) * 1e3, "polish_ms": (t2 - t1) * 1e3}
 

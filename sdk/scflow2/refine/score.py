@@ -41,7 +41,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ..render import PreparedMesh, render
+from ..render import PreparedMesh, RenderResult, render_strided
 
 OCCLUDED_WEIGHT = 0.25
 EDGE_RING_PX = 2
@@ -79,22 +79,27 @@ def pose_score(
     obs_mask: np.ndarray | None = None,
     tol_m: float | None = None,
     stride: int = 2,
+    ren: RenderResult | None = None,
 ) -> ScoreResult:
     """mesh: PreparedMesh (metres); K_crop: (3, 3) crop intrinsics; T_cam_obj: (4, 4);
     depth_crop: (S, S) float32 metres, 0 = invalid (the crop of the refine call); obs_mask:
     optional (S, S) bool observed object mask; tol_m: agreement tolerance (default
-    `default_tol_m`); stride: subsampling of the crop (1 = every pixel) -> ScoreResult."""
+    `default_tol_m`); stride: subsampling of the crop (1 = every pixel); ren: the render of
+    T_cam_obj at this stride when already made (`render_strided(mesh, K_crop, T, (S, S),
+    stride)`), else it is rendered here -> ScoreResult."""
     tol = float(tol_m) if tol_m is not None else default_tol_m(mesh)
     s = max(int(stride), 1)
     depth = np.asarray(depth_crop, np.float64)[::s, ::s]
     depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0)
     h, w = depth.shape
-    K_s = np.diag([1.0 / s, 1.0 / s, 1.0]) @ np.asarray(K_crop, np.float64)
     T = np.asarray(T_cam_obj, np.float64)
     mask_obs = None if obs_mask is None else np.asarray(obs_mask, bool)[::s, ::s]
     if T[2, 3] <= 1e-3:
         return ScoreResult(0.0, 0.0, 1.0, None if mask_obs is None else 0.0, tol, 0, 0)
-    ren = render(mesh, K_s, T, (h, w))
+    if ren is None:
+        ren = render_strided(mesh, K_crop, T, depth_crop.shape, s)
+    elif ren.depth.shape != (h, w):
+        raise ValueError(f"pose_score: ren is {ren.depth.shape}, expected the stride-{s} render {(h, w)}.")
     m = ren.mask
     z_m = ren.depth.astype(np.float64)
     z_o = depth[m]

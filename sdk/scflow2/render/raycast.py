@@ -244,3 +244,23 @@ def render(
     """Render one mesh. mesh: PreparedMesh; K: (3, 3); T_cam_obj: (4, 4) metres; size: (H, W);
     shade: False = geometry only (rgb None)."""
     return render_scene([(mesh, T_cam_obj)], K, size, light, background, shade)
+
+
+def render_strided(mesh: PreparedMesh, K: np.ndarray, T_cam_obj: np.ndarray, size: tuple[int, int],
+                   stride: int, shade: bool = False) -> RenderResult:
+    """Render every `stride`-th pixel of an (H, W) image exactly: pixel (j, i) of the result is
+    image pixel (stride j, stride i) (K_s = diag(1/s, 1/s, 1) K), so it equals
+    `subsample(render(mesh, K, T, size), stride)`. -> (ceil(H/s), ceil(W/s)) RenderResult."""
+    s = int(stride)
+    h, w = size
+    K_s = np.diag([1.0 / s, 1.0 / s, 1.0]) @ np.asarray(K, np.float64) if s > 1 else K
+    return render(mesh, K_s, T_cam_obj, ((h + s - 1) // s, (w + s - 1) // s), shade=shade)
+
+
+def subsample(ren: RenderResult, stride: int) -> RenderResult:
+    """Every `stride`-th pixel of a render (see render_strided)."""
+    s = int(stride)
+    if s == 1:
+        return ren
+    return RenderResult(*(None if a is None else a[::s, ::s] for a in (
+        ren.rgb, ren.depth, ren.mask, ren.xyz_obj, ren.normals_cam, ren.face_id, ren.instance)))
