@@ -22,7 +22,7 @@ from scflow2_training.model import ModelConfig, SCFlow2Lite
 
 from .graphs import (
     ENCODER_INPUTS, ENCODER_OUTPUTS, ITERATION_INPUTS, ITERATION_OUTPUTS, POSE_HEAD_INPUTS,
-    POSE_HEAD_OUTPUTS, EncoderGraph, example_inputs,
+    POSE_HEAD_OUTPUTS, EncoderGraph, IterationGraph, example_inputs,
 )
 
 OPSET = 17
@@ -49,7 +49,7 @@ def export_model(model: SCFlow2Lite, out: Path, provenance: dict | None = None) 
     ex = example_inputs(cfg)
     with torch.no_grad():
         _export(EncoderGraph(model), ex["encoder"], out / "encoder.onnx", ENCODER_INPUTS, ENCODER_OUTPUTS)
-        _export(model.iteration, ex["iteration"], out / "iteration.onnx", ITERATION_INPUTS, ITERATION_OUTPUTS)
+        _export(IterationGraph(model), ex["iteration"], out / "iteration.onnx", ITERATION_INPUTS, ITERATION_OUTPUTS)
         _export(model.pose_head, ex["pose_head"], out / "pose_head.onnx", POSE_HEAD_INPUTS, POSE_HEAD_OUTPUTS)
     graphs = {}
     for name in ("encoder", "iteration", "pose_head"):

@@ -17,7 +17,7 @@ ENCODER_INPUTS = ["real_rgb", "real_xyz", "ren_rgb", "ren_xyz"]
 ENCODER_OUTPUTS = ["corr0", "corr1", "corr2", "h0", "inp"]
 ITERATION_INPUTS = ["corr0", "corr1", "corr2", "h", "inp", "ae", "lookup_flow", "induced_flow", "field_R",
                     "field_t", "ren_depth", "real_depth", "grid_mask", "K_grid"]
-ITERATION_OUTPUTS = ["h_out", "ae_out", "field", "aux_flow", "dx_global"]
+ITERATION_OUTPUTS = ["h_out", "ae_out", "field", "aux_flow", "dx_global", "confidence"]
 POSE_HEAD_INPUTS = ["field"]
 POSE_HEAD_OUTPUTS = ["rot6d", "dt"]
 
@@ -35,6 +35,17 @@ class EncoderGraph(nn.Module):
         while len(pyr) < 3:
             pyr.append(pyr[-1][..., :1, :1])
         return (*pyr, h0, inp)
+
+
+class IterationGraph(nn.Module):
+    """One iteration with the confidence output (mean GN weight over the valid cells)."""
+
+    def __init__(self, model: SCFlow2Lite):
+        super().__init__()
+        self.iteration = model.iteration
+
+    def forward(self, *args):
+        return self.iteration(*args, with_confidence=True)
 
 
 def example_inputs(cfg: ModelConfig, batch: int = 2) -> dict[str, tuple[torch.Tensor, ...]]:

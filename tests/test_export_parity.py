@@ -65,12 +65,13 @@ def test_graph_outputs_match_torch(exported):
         got = ref.graphs.encode(*(x.numpy() for x in ex["encoder"]))
         for w, g in zip(want, (*got.corr, got.h0, got.inp)):
             np.testing.assert_allclose(g, w.numpy(), atol=1e-4, rtol=1e-4)
-        want = model.iteration(*ex["iteration"])
+        want = model.iteration(*ex["iteration"], with_confidence=True)
         names = ["corr0", "corr1", "corr2", "h", "inp", "ae", "lookup_flow", "induced_flow", "field_R", "field_t",
                  "ren_depth", "real_depth", "grid_mask", "K_grid"]
         got = ref.graphs.iterate({n: x.numpy() for n, x in zip(names, ex["iteration"])})
-        for w, g in zip(want, (got.h, got.ae, got.field, got.aux_flow, got.dx_global)):
+        for w, g in zip(want, (got.h, got.ae, got.field, got.aux_flow, got.dx_global, got.confidence)):
             np.testing.assert_allclose(g, w.numpy(), atol=1e-4, rtol=1e-4)
+        assert got.confidence.shape == (3,) and np.all((got.confidence > 0) & (got.confidence < 1))
         want = model.pose_head(*ex["pose_head"])
         got = ref.graphs.pose_head(ex["pose_head"][0].numpy())
         for w, g in zip(want, (got.rot6d, got.dt)):
@@ -161,6 +162,47 @@ def test_manifest_names_mismatch(exported, tmp_path):
     (dst / "manifest.json").write_text(json.dumps(man))
     with pytest.raises(ModelLoadError, match="differ from the manifest"):
         PoseRefiner.from_onnx(dst)
+
+
+def test_confidence_guard(exported, frame):
+    """The network's confidence (mean GN weight) is reported; below guard_min_confidence the
+    result is DIVERGED and keeps the initial pose."""
+    from scflow2 import RefinerConfig, Status
+
+    _, folder = exported
+    rgb, depth, K, pm, T = frame
+    T0 = perturb_pose(T, 5.0, 0.005, np.random.default_rng(3))
+    res = PoseRefiner.from_onnx(folder).refine(rgb, depth, K, pm, T0)
+    assert res.confidence is not None and 0.0 < res.confidence < 1.0
+    cfg = RefinerConfig(guard_min_confidence=min(res.confidence + 0.01, 0.999), select_by_score=False)
+    low = PoseRefiner.from_onnx(folder, config=cfg).refine(rgb, depth, K, pm, T0)
+    assert low.status is Status.DIVERGED and "confidence" in low.message
+    np.testing.assert_array_equal(low.pose, T0)
+    off = PoseRefiner.from_onnx(folder, config=RefinerConfig(guard=False, guard_min_confidence=0.999, select_by_score=False))
+    assert off.refine(rgb, depth, K, pm, T0).status is Status.OK
+
+
+def test_model_without_confidence_output_still_loads(exported, frame, tmp_path):
+    """A model folder exported before the confidence output: refine works, confidence None."""
+    import hashlib
+
+    import onnx
+
+    _, folder = exported
+    dst = tmp_path / "old"
+    shutil.copytree(folder, dst)
+    g = onnx.load(str(dst / "iteration.onnx"))
+    keep = [o for o in g.graph.output if o.name != "confidence"]
+    del g.graph.output[:]
+    g.graph.output.extend(keep)
+    onnx.save(g, str(dst / "iteration.onnx"))
+    man = json.loads((dst / "manifest.json").read_text())
+    man["graphs"]["iteration"]["outputs"].pop("confidence")
+    man["graphs"]["iteration"]["sha256"] = hashlib.sha256((dst / "iteration.onnx").read_bytes()).hexdigest()
+    (dst / "manifest.json").write_text(json.dumps(man))
+    rgb, depth, K, pm, T = frame
+    res = PoseRefiner.from_onnx(dst).refine(rgb, depth, K, pm, T)
+    assert res.confidence is None and res.status.value == "ok"
 
 
 def test_bad_provider_and_missing_folder(exported, tmp_path):

@@ -8,7 +8,9 @@ flow with the shape constraint off); induced_flow (B, 2, g, g); field_R (B, 3, 3
 field_t (B, 3) metres (constant field P_{k-1} P0^-1); ren_depth, real_depth, grid_mask
 (B, 1, g, g); K_grid (B, 3, 3).
 Outputs: h, ae, field (B, 19, g, g) for the pose head, aux_flow (B, 2, g, g) grid cells,
-dx_global (B, 6) the global rigid GN increment (twist [v, w]).
+dx_global (B, 6) the global rigid GN increment (twist [v, w]); with_confidence=True (the
+exported graph) adds confidence (B,): the mean Gauss-Newton weight over the valid cells and
+the three residual channels, in (0, 1) (the network's own trust in its correspondences).
 """
 
 from __future__ import annotations
@@ -63,7 +65,7 @@ class Iteration(nn.Module):
         return m.clamp(-MOTION_CLAMP, MOTION_CLAMP)
 
     def forward(self, corr0, corr1, corr2, h, inp, ae, lookup_flow, induced_flow, field_R, field_t,
-                ren_depth, real_depth, grid_mask, K_grid):
+                ren_depth, real_depth, grid_mask, K_grid, with_confidence: bool = False):
         cfg = self.cfg
         pyramid = [corr0, corr1, corr2][: cfg.corr_levels]
         B, _, g, _ = h.shape
@@ -80,4 +82,8 @@ class Iteration(nn.Module):
         field = torch.cat([R_i.reshape(B, g * g, 9), 10 * t_i, dx, valid[..., None]], -1)
         field = field.reshape(B, g, g, -1).permute(0, 3, 1, 2)
         aux_flow = (induced_flow + delta[:, :2]) * grid_mask
+        if with_confidence:
+            n_valid = grid_mask.sum((1, 2, 3)).clamp_min(1.0)
+            confidence = (weight.mean(1, keepdim=True) * grid_mask).sum((1, 2, 3)) / n_valid
+            return h, ae, field, aux_flow, dx_global, confidence
         return h, ae, field, aux_flow, dx_global

@@ -32,6 +32,11 @@ class IterationOut:
     field: np.ndarray
     aux_flow: np.ndarray
     dx_global: np.ndarray
+    confidence: np.ndarray | None = None  # (B,) mean GN weight in (0, 1); None for models exported without it
+
+
+_ITERATION_FIELDS = {"h_out": "h", "ae_out": "ae", "field": "field", "aux_flow": "aux_flow",
+                     "dx_global": "dx_global", "confidence": "confidence"}
 
 
 @dataclass(frozen=True)
@@ -80,6 +85,12 @@ class Graphs:
                                  f"(available: {available}); pass providers=['CPUExecutionProvider'].")
         self.sessions = {g: _session(Path(folder) / manifest.graphs[g].file, manifest.graphs[g], providers, threads, opt_level)
                          for g in GRAPH_NAMES}
+        names = [o.name for o in self.sessions["iteration"].get_outputs()]
+        unknown = sorted(set(names) - set(_ITERATION_FIELDS))
+        if unknown or not set(_ITERATION_FIELDS) - {"confidence"} <= set(names):
+            raise ModelLoadError(f"iteration graph outputs {names} are not the ones this SDK reads "
+                                 f"({sorted(_ITERATION_FIELDS)}, confidence optional); re-export the model.")
+        self._iteration_names = names
 
     def encode(self, real_rgb, real_xyz, ren_rgb, ren_xyz) -> EncoderOut:
         c0, c1, c2, h0, inp = self.sessions["encoder"].run(
@@ -87,7 +98,9 @@ class Graphs:
         return EncoderOut((c0, c1, c2), h0, inp)
 
     def iterate(self, feeds: dict[str, np.ndarray]) -> IterationOut:
-        return IterationOut(*self.sessions["iteration"].run(None, feeds))
+        sess = self.sessions["iteration"]
+        names = self._iteration_names
+        return IterationOut(**{_ITERATION_FIELDS[n]: v for n, v in zip(names, sess.run(names, feeds))})
 
     def pose_head(self, field: np.ndarray) -> PoseHeadOut:
         return PoseHeadOut(*self.sessions["pose_head"].run(None, {"field": field}))

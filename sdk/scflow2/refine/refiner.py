@@ -54,6 +54,10 @@ class RefinerConfig:
     guard: bool = True  # keep the initial pose when the refined one is implausible
     guard_max_shift_diameters: float = 1.0  # moved further than this x the object diameter
     guard_max_rotation_deg: float = 90.0
+    # network confidence (mean GN weight, last iteration) below this: diverged. 0.02 measured on
+    # 240 noise-sweep cases (step-8048 model): fires on 6 %, of which 60 % made the pose worse, none
+    # refined to ADD < 0.1 d (confidence AUC for "made worse" 0.80). Re-measure for a new model.
+    guard_min_confidence: float = 0.02
 
     def __post_init__(self):
         if not (0.5 <= self.rho <= 4.0):
@@ -62,6 +66,8 @@ class RefinerConfig:
             raise InputError(f"RefinerConfig.iterations must be None or an int in [0, {MAX_ITERATIONS}], got {self.iterations!r}.")
         if self.guard_max_shift_diameters <= 0 or self.guard_max_rotation_deg <= 0:
             raise InputError("RefinerConfig guard thresholds must be positive.")
+        if not 0.0 <= self.guard_min_confidence < 1.0:
+            raise InputError(f"RefinerConfig.guard_min_confidence must be in [0, 1), got {self.guard_min_confidence}.")
 
 
 @dataclass(frozen=True)
@@ -69,7 +75,10 @@ class RefineResult:
     """pose: (4, 4) float64 T_cam_obj, metres; poses: the pose after every iteration
     (poses[0] is the initial pose, then one per network iteration); score: the depth/edge
     agreement in [0, 1] of the returned pose (score.pose_score); chosen: which candidate was
-    returned ("initial", "network" or "polished"); timings_ms: per stage."""
+    returned ("initial", "network" or "polished"); confidence: the network's own confidence
+    after its last iteration (mean Gauss-Newton weight over the valid grid cells, in (0, 1);
+    None when the network did not run or the model has no confidence output); timings_ms:
+    per stage."""
 
     pose: np.ndarray
     initial_pose: np.ndarray
@@ -79,6 +88,7 @@ class RefineResult:
     chosen: str = "network"
     timings_ms: dict[str, float] = field(default_factory=dict)
     message: str = ""  # why, when status is not OK
+    confidence: float | None = None
 
 
 @dataclass
@@ -189,21 +199,25 @@ class PoseRefiner:
         t["crop_render"] = time.perf_counter()
         run = [i for i, p in enumerate(preps) if p.status in (Status.OK, Status.NO_DEPTH)]
         trajectories = {i: [P0s[i]] for i in range(len(preps))}
+        confidences: dict[int, list[float]] = {i: [] for i in range(len(preps))}
         stage = {"encoder": 0.0, "iterations": 0.0, "numpy": 0.0}
         if run:
-            self._loop([preps[i] for i in run], n_iter, [trajectories[i] for i in run], stage)
+            self._loop([preps[i] for i in run], n_iter, [trajectories[i] for i in run], stage,
+                       [confidences[i] for i in run])
         t["loop"] = time.perf_counter()
         results = []
         for i, p in enumerate(preps):
             traj = trajectories[i]
-            pose, status = self._guard(P0s[i], traj[-1], prepared_meshes[i].diameter, p.status)
+            conf = confidences[i][-1] if confidences[i] else None
+            pose, status = self._guard(P0s[i], traj[-1], prepared_meshes[i].diameter, p.status, conf)
             pose, score, chosen, t_sel = self._select(prepared_meshes[i], p, P0s[i], pose, status)
             timings = {"mesh_prepare": (t["mesh"] - t["start"]) * 1e3, "crop_render": (t["crop_render"] - t["mesh"]) * 1e3,
                        **{k: v * 1e3 for k, v in stage.items()}, **t_sel}
             timings["total"] = (time.perf_counter() - t["start"]) * 1e3
             back = se3_inverse(to_centred[i])
+            message = p.message or ("" if status is p.status else self._guard_reason)
             results.append(RefineResult(pose @ back, P0s[i] @ back, [T @ back for T in traj], status, score, chosen,
-                                        timings, p.message))
+                                        timings, message, conf))
         return results
 
     def _select(self, mesh: PreparedMesh, p: _Prepared, P0: np.ndarray, P_net: np.ndarray, status: Status):
@@ -233,9 +247,13 @@ class PoseRefiner:
         t2 = time.perf_counter()
         return cands[j].copy(), float(scores[j]), names[j], {"score_ms": (t1 - t0) * 1e3, "polish_ms": (t2 - t1) * 1e3}
 
-    def _guard(self, P0: np.ndarray, P: np.ndarray, diameter: float, status: Status) -> tuple[np.ndarray, Status]:
+    _guard_reason = "the refined pose was implausible (moved or rotated too far, or low network confidence); initial pose kept"
+
+    def _guard(self, P0: np.ndarray, P: np.ndarray, diameter: float, status: Status,
+               confidence: float | None = None) -> tuple[np.ndarray, Status]:
         """Divergence guard: a non-finite pose is never returned; with config.guard, neither is
-        one that moved further than the object's size or rotated implausibly far."""
+        one that moved further than the object's size, rotated implausibly far, or that the
+        network itself was not confident of (confidence < config.guard_min_confidence)."""
         if not np.all(np.isfinite(P)):
             return P0.copy(), Status.DIVERGED
         if self.config.guard and status in (Status.OK, Status.NO_DEPTH):
@@ -243,11 +261,14 @@ class PoseRefiner:
             angle = rotation_angle_deg(P[:3, :3] @ P0[:3, :3].T)
             if shift > self.config.guard_max_shift_diameters * diameter or angle > self.config.guard_max_rotation_deg:
                 return P0.copy(), Status.DIVERGED
+            if confidence is not None and confidence < self.config.guard_min_confidence:
+                return P0.copy(), Status.DIVERGED
         return P.copy(), status
 
-    def _loop(self, preps: list[_Prepared], n_iter: int, trajectories: list[list[np.ndarray]], stage: dict) -> None:
+    def _loop(self, preps: list[_Prepared], n_iter: int, trajectories: list[list[np.ndarray]], stage: dict,
+              confidences: list[list[float]]) -> None:
         """Encode once, then N x (iteration graph, pose head graph, numpy pose update,
-        numpy pose-induced flow, field reset)."""
+        numpy pose-induced flow, field reset). Appends to trajectories and confidences."""
         stack = lambda xs, dt=np.float32: np.ascontiguousarray(np.stack(xs).astype(dt))  # noqa: E731
         t0 = time.perf_counter()
         enc = self.graphs.encode(*(stack([getattr(p.inputs, k) for p in preps]) for k in ("real_rgb", "real_xyz", "ren_rgb", "ren_xyz")))
@@ -283,6 +304,8 @@ class PoseRefiner:
                              head.rot6d.astype(np.float64), head.dt.astype(np.float64))
             for b in range(B):
                 trajectories[b].append(P[b].copy())
+                if it.confidence is not None:
+                    confidences[b].append(float(it.confidence[b]))
             t4 = time.perf_counter()
             stage["numpy"] += (t2 - t1) + (t4 - t3)
             stage["iterations"] += t3 - t2
