@@ -23,6 +23,7 @@ import trimesh
 from scflow2.geometry import make_pose, perturb_pose, random_rotation, se3_act
 from scflow2.refine.crop import crop_box_from_pose, warp_depth
 from scflow2.refine.polish import PolishConfig, PolishStatus, polish_pose
+from scflow2.refine.register import RegisterConfig, register_pose
 from scflow2.refine.score import pose_score
 from scflow2.render import PreparedMesh, render, render_scene, render_strided, subsample
 
@@ -336,6 +337,46 @@ def test_shared_renders_give_identical_results():
     np.testing.assert_array_equal(a.pose, b.pose)
     with pytest.raises(ValueError, match="stride"):
         pose_score(fr.mesh, K_crop, T0, depth_crop, ren=full)
+
+
+# -- registration rescue (nearest-neighbour ICP) ------------------------------------------
+
+def test_register_reaches_beyond_the_polish_basin():
+    """From 20 deg / 20 mm (outside the projective polish's basin) the NN-ICP rescue brings
+    most cases under 0.1 d ADD (which candidate is returned is the refiner's score-based
+    choice; here only the reach is checked)."""
+    rng = np.random.default_rng(51)
+    reg_ok, pol_ok, n = 0, 0, 0
+    for name in ("box_bump", "bumpy", "l_shape"):
+        for _ in range(4):
+            fr = make_frame(mesh(name), rng, noise_m=0.001)
+            T0 = perturb_pose(fr.T_gt, 20.0, 0.02, rng)
+            K_crop, depth_crop = crop_for(fr, T0)
+            reg = register_pose(fr.mesh, K_crop, T0, depth_crop)
+            pol = polish_pose(fr.mesh, K_crop, T0, depth_crop)
+            d = fr.mesh.diameter
+            reg_ok += add_m(fr.mesh, reg.pose, fr.T_gt) < 0.1 * d
+            pol_ok += add_m(fr.mesh, pol.pose, fr.T_gt) < 0.1 * d
+            n += 1
+            assert np.all(np.isfinite(reg.pose)) and reg.steps_run <= 3 * RegisterConfig().steps_per_distance
+    print(f"ADD < 0.1 d from 20 deg / 20 mm: register {reg_ok}/{n}, polish {pol_ok}/{n}")
+    assert reg_ok >= 0.75 * n and reg_ok > pol_ok, (reg_ok, pol_ok, n)
+
+
+def test_register_never_nan_and_flags_failures():
+    fr = make_frame(mesh("bumpy"), np.random.default_rng(52))
+    K_crop, depth_crop = crop_for(fr, fr.T_gt)
+    res = register_pose(fr.mesh, K_crop, fr.T_gt, np.zeros_like(depth_crop))
+    assert res.status is PolishStatus.NO_DEPTH and np.array_equal(res.pose, fr.T_gt)
+    away = fr.T_gt.copy()
+    away[0, 3] += 1.0
+    assert register_pose(fr.mesh, K_crop, away, depth_crop).status is PolishStatus.NOT_VISIBLE
+    noisy = np.where(np.random.default_rng(0).random(depth_crop.shape) < 0.5, np.nan, depth_crop)
+    assert np.all(np.isfinite(register_pose(fr.mesh, K_crop, fr.T_gt, noisy).pose))
+    assert register_pose(fr.mesh, K_crop, fr.T_gt, depth_crop, RegisterConfig(enabled=False)).status is PolishStatus.DISABLED
+    for bad in ({"distances_m": ()}, {"steps_per_distance": 0}, {"rescue_below": 2.0}):
+        with pytest.raises(ValueError):
+            RegisterConfig(**bad)
 
 # -- measurements (not collected by pytest) ------------------------------------------------
 

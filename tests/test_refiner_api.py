@@ -87,3 +87,19 @@ def test_manifest_constants_must_match_the_sdk(tmp_path):
     (dst / "manifest.json").write_text(json.dumps(man))
     with pytest.raises(ModelLoadError, match="pose_update_f"):
         PoseRefiner.from_onnx(dst)
+
+
+def test_registration_rescue_only_adds_a_better_candidate(frame):
+    """With the rescue forced (rescue_below = 1) the returned score is never lower than
+    without it, and its time is reported; disabled, it never runs."""
+    from scflow2 import RegisterConfig
+    from scflow2.geometry import perturb_pose
+
+    T0 = perturb_pose(frame.T_init, 20.0, 0.02, np.random.default_rng(7))
+    d = scflow2.default_model_dir()
+    forced = PoseRefiner.from_onnx(d, config=RefinerConfig(register=RegisterConfig(rescue_below=1.0)))
+    off = PoseRefiner.from_onnx(d, config=RefinerConfig(register=RegisterConfig(enabled=False)))
+    a = forced.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0)
+    b = off.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0)
+    assert a.score >= b.score and a.timings_ms["register_ms"] > 0.5 and b.timings_ms["register_ms"] < 0.5
+    assert b.chosen != "registered" and a.chosen in ("initial", "network", "polished", "registered")

@@ -246,6 +246,41 @@ def _stats(x, n, x_obs, n_model: int, cfg: PolishConfig) -> tuple[float, float]:
     return float(inl.sum()) / n_model, rms
 
 
+def point_to_plane_step(T: np.ndarray, x: np.ndarray, n: np.ndarray, r: np.ndarray, wt: np.ndarray,
+                        centre_obj: np.ndarray, radius: float, max_step_m: float, damping: float,
+                        weak_dof_rel: float) -> tuple[np.ndarray, float, int] | None:
+    """One damped, weighted point-to-plane Gauss-Newton step (module docstring, steps 4-5).
+
+    T: (4, 4) current T_cam_obj; x, n: (M, 3) model points and unit normals, camera frame;
+    r: (M,) residuals n . (x - x_obs); wt: (M,) robust weights; centre_obj: (3,) pivot in the
+    object frame; radius: metres (scales the rotation block); max_step_m: trust region (the
+    step moves no point of the object's sphere more than this). -> (new T, step size in
+    metres, number of weak directions left unchanged), or None when the solve is not finite."""
+    c = T[:3, :3] @ centre_obj + T[:3, 3]
+    J = np.concatenate([n, _cross(x - c, n) / radius], 1)  # (M, 6): [v, w * radius]
+    Jw = J * wt[:, None]
+    H = Jw.T @ J
+    g = Jw.T @ r
+    lam = damping * np.trace(H) / 6 + 1e-12
+    try:
+        e, V = np.linalg.eigh(H)
+    except np.linalg.LinAlgError:
+        return None
+    strong = e >= weak_dof_rel * max(e[-1], 1e-300)
+    xi = -V @ np.where(strong, (V.T @ g) / (e + lam), 0.0)
+    if not np.all(np.isfinite(xi)):
+        return None
+    size = max(np.linalg.norm(xi[:3]), np.linalg.norm(xi[3:]))  # metres (rotation at the rim)
+    if size > max_step_m:
+        xi *= max_step_m / size
+    xi[3:] /= radius
+    E = se3_exp(xi)  # T <- C E C^-1 T, C = translation(c): x -> c + dR (x - c) + dt
+    T_new = np.eye(4)
+    T_new[:3, :3] = E[:3, :3] @ T[:3, :3]
+    T_new[:3, 3] = E[:3, :3] @ (T[:3, 3] - c) + c + E[:3, 3]
+    return T_new, float(size), int(6 - strong.sum())
+
+
 def polish_pose(
     mesh: PreparedMesh,
     K_crop: np.ndarray,
@@ -312,31 +347,10 @@ def polish_pose(
             frac0 = float(inl.sum()) / len(model.pts_obj)
             if frac0 < cfg.min_inlier_frac:
                 return PolishResult(T0, 0, frac0, float("inf"), renders, PolishStatus.DEGENERATE)
-        x, n, r, wt = x[inl], n[inl], r[inl], wt[inl]
-        c = T[:3, :3] @ centre + T[:3, 3]  # pivot: the object's box centre (module docstring)
-        J = np.concatenate([n, _cross(x - c, n) / radius], 1)  # (M, 6): [v, w * radius]
-        Jw = J * wt[:, None]
-        H = Jw.T @ J
-        g = Jw.T @ r
-        lam = cfg.damping * np.trace(H) / 6 + 1e-12
-        try:
-            e, V = np.linalg.eigh(H)
-        except np.linalg.LinAlgError:
+        step = point_to_plane_step(T, x[inl], n[inl], r[inl], wt[inl], centre, radius, gate, cfg.damping, cfg.weak_dof_rel)
+        if step is None:
             return PolishResult(T0, steps_run, 0.0, float("inf"), renders, PolishStatus.DEGENERATE)
-        strong = e >= cfg.weak_dof_rel * max(e[-1], 1e-300)
-        weak_dofs = int(6 - strong.sum())
-        xi = -V @ np.where(strong, (V.T @ g) / (e + lam), 0.0)
-        if not np.all(np.isfinite(xi)):
-            return PolishResult(T0, steps_run, 0.0, float("inf"), renders, PolishStatus.DEGENERATE)
-        size = max(np.linalg.norm(xi[:3]), np.linalg.norm(xi[3:]))  # metres (rotation at the rim)
-        if size > gate:
-            xi *= gate / size
-        xi[3:] /= radius
-        E = se3_exp(xi)  # T <- C E C^-1 T: x -> c + dR (x - c) + dt
-        T_new = np.eye(4)
-        T_new[:3, :3] = E[:3, :3] @ T[:3, :3]
-        T_new[:3, 3] = E[:3, :3] @ (T[:3, 3] - c) + c + E[:3, 3]
-        T = T_new
+        T, size, weak_dofs = step
         steps_run += 1
         if size < cfg.min_step_m:
             break

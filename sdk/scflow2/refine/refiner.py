@@ -27,6 +27,7 @@ from .induced_flow import pose_induced_flow, reference_projection
 from .inputs import crop_inputs, grid_depth_from_crop
 from .manifest import load_manifest
 from .polish import PolishConfig, PolishStatus, polish_pose
+from .register import RegisterConfig, register_pose
 from .pose_update import POSE_UPDATE_MODES, compose_pose, relative_field
 from .score import pose_score
 
@@ -50,7 +51,8 @@ class RefinerConfig:
     rho: float = 1.1
     iterations: int | None = None
     polish: PolishConfig = PolishConfig()  # depth polish after the network (polish.py)
-    select_by_score: bool = True  # return the best-scoring of initial / network / polished
+    register: RegisterConfig = RegisterConfig()  # NN-ICP rescue of poorly scoring results (register.py)
+    select_by_score: bool = True  # return the best-scoring of initial / network / polished / registered
     guard: bool = True  # keep the initial pose when the refined one is implausible
     guard_max_shift_diameters: float = 1.0  # moved further than this x the object diameter
     guard_max_rotation_deg: float = 90.0
@@ -75,7 +77,7 @@ class RefineResult:
     """pose: (4, 4) float64 T_cam_obj, metres; poses: the pose after every iteration
     (poses[0] is the initial pose, then one per network iteration); score: the depth/edge
     agreement in [0, 1] of the returned pose (score.pose_score); chosen: which candidate was
-    returned ("initial", "network" or "polished"); confidence: the network's own confidence
+    returned ("initial", "network", "polished" or "registered"); confidence: the network's own confidence
     after its last iteration (mean Gauss-Newton weight over the valid grid cells, in (0, 1);
     None when the network did not run or the model has no confidence output); timings_ms:
     per stage."""
@@ -222,10 +224,12 @@ class PoseRefiner:
 
     def _select(self, mesh: PreparedMesh, p: _Prepared, P0: np.ndarray, P_net: np.ndarray, status: Status):
         """Section 2, step 7: score the initial and the network pose against the observed depth,
-        polish the better one, and return the best-scoring of the three (ties keep the earlier
-        candidate, so the initial pose wins a tie). Renders are shared: the initial pose's score
-        reads the crop render made before the loop, the polish starts from the render its
-        candidate was scored with. -> (pose, score, chosen, timings_ms)."""
+        polish the better one; if the best score is still below config.register.rescue_below,
+        register the best pose by nearest-neighbour ICP (register.py); return the best-scoring
+        candidate (ties keep the earlier one, so the initial pose wins a tie). Renders are
+        shared: the initial pose's score reads the crop render made before the loop, the
+        polish and the registration start from the render their pose was scored with.
+        -> (pose, score, chosen, timings_ms)."""
         t0 = time.perf_counter()
         s, shape = SCORE_STRIDE, p.depth_crop.shape if p.depth_crop is not None else None
         if status not in (Status.OK, Status.DIVERGED) or not self.config.select_by_score:
@@ -236,16 +240,32 @@ class PoseRefiner:
         if status is not Status.DIVERGED:  # (the guard already reverted to P0)
             names, cands, renders = names + ["network"], cands + [P_net], renders + [render_strided(mesh, p.K_crop, P_net, shape, s)]
         scores = [pose_score(mesh, p.K_crop, T, p.depth_crop, stride=s, ren=r).score for T, r in zip(cands, renders)]
+
+        def add(name: str, T: np.ndarray, base: int) -> None:
+            ren = render_strided(mesh, p.K_crop, T, shape, s)
+            sc = pose_score(mesh, p.K_crop, T, p.depth_crop, stride=s, ren=ren).score
+            if sc > scores[base]:
+                names.append(name)
+                cands.append(T)
+                renders.append(ren)
+                scores.append(sc)
+
         j = int(np.argmax(scores))
         t1 = time.perf_counter()
         cfg = self.config.polish
         pol = polish_pose(mesh, p.K_crop, cands[j], p.depth_crop, cfg, ren=renders[j] if cfg.render_stride == s else None)
         if pol.status is PolishStatus.OK:
-            sc = pose_score(mesh, p.K_crop, pol.pose, p.depth_crop, stride=s).score
-            if sc > scores[j]:
-                names, cands, scores, j = names + ["polished"], cands + [pol.pose], scores + [sc], len(cands)
+            add("polished", pol.pose, j)
         t2 = time.perf_counter()
-        return cands[j].copy(), float(scores[j]), names[j], {"score_ms": (t1 - t0) * 1e3, "polish_ms": (t2 - t1) * 1e3}
+        j, reg_cfg = int(np.argmax(scores)), self.config.register
+        if reg_cfg.enabled and scores[j] < reg_cfg.rescue_below:
+            reg = register_pose(mesh, p.K_crop, cands[j], p.depth_crop, reg_cfg, ren=renders[j])
+            if reg.status is PolishStatus.OK:
+                add("registered", reg.pose, j)
+            j = int(np.argmax(scores))
+        t3 = time.perf_counter()
+        return cands[j].copy(), float(scores[j]), names[j], {
+            "score_ms": (t1 - t0) * 1e3, "polish_ms": (t2 - t1) * 1e3, "register_ms": (t3 - t2) * 1e3}
 
     _guard_reason = "the refined pose was implausible (moved or rotated too far, or low network confidence); initial pose kept"
 

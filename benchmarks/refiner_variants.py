@@ -1,0 +1,42 @@
+"""Compare RefinerConfig variants on the noise sweep's frames (same frames and initial poses as
+`scflow2 bench noise-sweep` with the same seed): BOP AR x 100, median time, degraded / improved
+rates per level, and how often the divergence guard fired.
+
+    python benchmarks/refiner_variants.py MODEL_DIR LEVELS N VARIANTS_JSON
+    python benchmarks/refiner_variants.py sdk/scflow2/models/default 10,30,40,50 40 \
+        '{"noreg": {"register": {"enabled": false}}, "default": {}}'
+
+VARIANTS_JSON maps a name to RefinerConfig keyword arguments; "register" and "polish" take
+the keyword arguments of RegisterConfig / PolishConfig.
+"""
+
+import json
+import sys
+from pathlib import Path
+
+from scflow2 import PolishConfig, RefinerConfig, RegisterConfig
+from scflow2_training.bench.frames import make_frames, zoo_sources
+from scflow2_training.bench.methods import Scflow2Method, initial_method
+from scflow2_training.bench.sweep import run_sweep
+
+NESTED = {"register": RegisterConfig, "polish": PolishConfig}
+
+
+def main(model: str, levels: str, n: str, variants: str) -> None:
+    frames = make_frames(zoo_sources(registry_cache=Path("cache/meshes")), int(n), seed=0, progress=False)
+    methods = {"initial": initial_method}
+    for name, kw in json.loads(variants).items():
+        kw = {k: NESTED[k](**v) if k in NESTED else v for k, v in kw.items()}
+        methods[name] = Scflow2Method(model, config=RefinerConfig(**kw))
+    res = run_sweep(frames, methods, [float(x) for x in levels.split(",")], progress=False)
+    for name in methods:
+        print(name.ljust(14), " ".join(
+            f"L{int(float(L))}: AR {a['ar'] * 100:5.1f} t {a['median_time_ms']:.0f} ms deg {a.get('degraded', 0) * 100:4.1f}"
+            f" imp {a.get('improved', 0) * 100:4.1f} |" for L, a in res["aggregates"][name].items()))
+    for name, m in methods.items():
+        if hasattr(m, "outcomes"):
+            print(name, "guard fired:", {L: f"{sum(s == 'diverged' for _, s in rows)}/{len(rows)}" for L, rows in m.outcomes.items()})
+
+
+if __name__ == "__main__":
+    main(*sys.argv[1:5])
