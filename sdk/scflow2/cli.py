@@ -68,7 +68,8 @@ def _cmd_refine(args) -> int:
     res = _model(args).refine(rgb, depth, K, mesh, pose, iterations=args.iterations)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "result.json").write_text(json.dumps({"status": res.status.value, "score": res.score, "pose": res.pose.tolist(),
+    (out / "result.json").write_text(json.dumps({"status": res.status.value, "message": res.message, "score": res.score,
+                                                 "chosen": res.chosen, "confidence": res.confidence, "pose": res.pose.tolist(),
                                                  "initial_pose": res.initial_pose.tolist(), "timings_ms": res.timings_ms}, indent=2))
     img = draw_overlay(rgb, K, [(mesh, res.initial_pose, BEFORE_BGR, "before"), (mesh, res.pose, AFTER_BGR, "after")])
     cv2.imwrite(str(out / "overlay.png"), img)

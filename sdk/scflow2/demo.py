@@ -79,7 +79,8 @@ def run_demo(out: Path, model_dir: Path | None = None, seed: int = 0) -> dict:
                                     (f.mesh, res.pose, AFTER_BGR, f"after: ADD {after['add_mm']:.1f} mm")],
                        title=f"scflow2 demo ({res.status.value}, {res.timings_ms['total']:.0f} ms)")
     cv2.imwrite(str(out / "overlay.png"), img)
-    result = {"status": res.status.value, "score": res.score, "before": before, "after": after,
+    result = {"status": res.status.value, "message": res.message, "score": res.score, "chosen": res.chosen,
+              "confidence": res.confidence, "before": before, "after": after,
               "initial_pose": f.T_init.tolist(), "refined_pose": res.pose.tolist(), "gt_pose": f.T_gt.tolist(),
               "timings_ms": res.timings_ms, "model": str(model_dir or default_model_dir())}
     (out / "result.json").write_text(json.dumps(result, indent=2))

@@ -18,7 +18,7 @@ from typing import Callable, Sequence, Union
 import cv2
 import numpy as np
 
-from scflow2 import RefinerConfig
+from scflow2 import RefinerConfig, RegisterConfig
 from scflow2.geometry.se3 import rotation_angle_deg, se3_act
 from scflow2.render import render
 
@@ -177,7 +177,8 @@ def chain(first: Method, second: Method) -> Method:
 
 def build_methods(names: Sequence[str], model_dir: str | Path | None = None, iterations: int | None = None,
                   icp_kwargs: dict | None = None) -> dict[str, Method]:
-    """Standard methods by name: initial, network, polish, scflow2, icp, gicp, scflow2+icp. ICP rows are
+    """Standard methods by name: initial, network, polish, polish+register, scflow2, icp, gicp,
+    scflow2+icp. ICP rows are
     skipped with a warning when open3d cannot be imported."""
     unknown = [n for n in names if n not in DEFAULT_METHODS]
     if unknown:
@@ -199,7 +200,9 @@ def build_methods(names: Sequence[str], model_dir: str | Path | None = None, ite
             out[n] = initial_method
         elif n == "network":
             out[n] = Scflow2Method(model_dir, iterations, config=RefinerConfig(select_by_score=False))
-        elif n == "polish":
+        elif n == "polish":  # depth polish of the initial pose only (no network, no NN-ICP rescue)
+            out[n] = Scflow2Method(model_dir, iterations=0, config=RefinerConfig(register=RegisterConfig(enabled=False)))
+        elif n == "polish+register":  # the refiner's classical stages alone: polish, then the NN-ICP rescue
             out[n] = Scflow2Method(model_dir, iterations=0)
         elif n in ("scflow2", "scflow2+icp"):
             if n == "scflow2+icp" and not icp_ok:

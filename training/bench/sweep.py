@@ -254,9 +254,12 @@ def _run_meta(args: argparse.Namespace, command: str, n: int, levels: list, mesh
                         "visib_fract": f.visib_fract} for f in frames]}
 
 
+CHOSEN = ("initial", "network", "polished", "registered")  # RefineResult.chosen values
+
+
 def selection_rates(methods: dict[str, Method]) -> dict:
-    """Per scflow2-based row and level: how often the refiner returned the initial, network or
-    polished pose, and how often the divergence guard fired (status 'diverged')."""
+    """Per scflow2-based row and level: how often the refiner returned the initial, network,
+    polished or registered pose, and how often the divergence guard fired (status 'diverged')."""
     out = {}
     for name, m in methods.items():
         outcomes = getattr(m, "outcomes", None)
@@ -265,7 +268,7 @@ def selection_rates(methods: dict[str, Method]) -> dict:
         out[name] = {}
         for level, rows in sorted(outcomes.items()):
             chosen = [c for c, _ in rows]
-            out[name][level] = {k: chosen.count(k) / len(rows) for k in ("initial", "network", "polished")}
+            out[name][level] = {k: chosen.count(k) / len(rows) for k in CHOSEN}
             out[name][level]["guard"] = sum(st == "diverged" for _, st in rows) / len(rows)
     return out
 

@@ -13,7 +13,8 @@ Method (T is T_cam_obj, metres):
         by `region_frac` x the projected diameter, with |z - z_T| < diameter; back-projected
         with K_crop, indexed once in a k-d tree.
     Coarse to fine, for each max correspondence distance d in `distances_m`, at most
-    `steps_per_distance` steps: x = T X_obj, nearest scene point x_obs (FLANN, `flann_checks`),
+    `steps_per_distance` steps: x = T X_obj, nearest scene point x_obs (exact, FLANN's
+    single k-d tree: repeatable),
     pairs closer than d kept; residual r = n . (x - x_obs) (model normals); Tukey weights
     (polish._weights, scale >= noise_floor_m); one point_to_plane_step (pivot the box centre,
     trust region d); next distance when the step moves less than `min_step_m`.
@@ -58,7 +59,6 @@ class RegisterConfig:
     min_points: int = 30
     max_motion_frac: float = 0.5
     min_step_m: float = 1e-4
-    flann_checks: int = 16
     damping: float = 1e-4
     weak_dof_rel: float = 1e-3
 
@@ -125,8 +125,10 @@ def register_pose(
     scene = _scene_points(depth, K, full_mask, T0, mesh.diameter, cfg)
     if not np.any(depth > 0) or len(scene) < cfg.min_points:
         return fail(PolishStatus.NO_DEPTH)
-    tree = cv2.flann_Index(scene, dict(algorithm=1, trees=1))  # FLANN_INDEX_KDTREE
-    params = dict(checks=int(cfg.flann_checks))
+    # FLANN_INDEX_KDTREE_SINGLE: one deterministic k-d tree, exact search (measured 0.5 ms for
+    # 1500 queries in 4000 points; the randomised KDTREE was 4x slower, inexact and not repeatable)
+    tree = cv2.flann_Index(scene, dict(algorithm=4, leaf_max_size=10))
+    params = dict(checks=32)
     pol = PolishConfig(noise_floor_m=cfg.noise_floor_m)  # the robust kernel's settings
     radius = max(mesh.diameter / 2, 1e-4)
     centre = mesh.bbox_corners.mean(0)
