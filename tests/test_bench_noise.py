@@ -98,6 +98,20 @@ def test_gt_pose_scores_perfectly_and_perturbed_pose_does_not(bumpy_source):
     assert bn.instance_ar(r20, frame.diameter) == pytest.approx(a20["ar"], abs=1e-12)
 
 
+def test_paper_jitter_mode(tmp_path):
+    """--paper-jitter: initial poses drawn like the training jitter (seeded), identity method
+    equal to the initial row, the report written."""
+    res = bn.main(["--paper-jitter", "--n", "3", "--methods", "initial", "--out", str(tmp_path), "--no-progress"],
+                  extra_methods={"copy": _copy_method})
+    a0, a1 = res["aggregates"]["initial"], res["aggregates"]["copy"]
+    assert a0["median_add_ratio"] == 1.0 and a1["median_add_mm"] == pytest.approx(a0["median_add_mm"], abs=1e-9)
+    assert 5.0 < a0["median_add_mm"] < 200.0 and a1["degraded"] == 0.0
+    md = (tmp_path / "paper_jitter.md").read_text()
+    assert "| initial |" in md and "| copy |" in md and "N(0, 15 deg)" in md
+    again = bn.main(["--paper-jitter", "--n", "3", "--methods", "initial", "--out", str(tmp_path), "--no-progress"])
+    assert again["aggregates"]["initial"]["median_add_mm"] == a0["median_add_mm"]
+
+
 def test_icp_rows_skipped_with_a_warning_without_open3d(monkeypatch):
     monkeypatch.setitem(sys.modules, "open3d", None)  # import open3d -> ImportError
     with pytest.warns(UserWarning, match="open3d"):

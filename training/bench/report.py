@@ -213,3 +213,22 @@ def bop_markdown(res: dict, lmo: bool = False) -> str:
                  "identity only and ADD(-S) is plain ADD (the ADD-S column shows the symmetric error). VSD is "
                  "symmetry-invariant.")
     return "\n".join(L) + "\n"
+
+
+def write_paper_jitter_report(out: Path, res: dict, meta: dict) -> None:
+    """paper_jitter.md / .json: every method from initial poses drawn like the paper's
+    training jitter (the validation protocol of training, on full frames through the SDK)."""
+    out = Path(out)
+    lines = ["# Paper training jitter (synthetic 640x480 RGB-D, novel meshes)", "", _header(meta), "",
+             "Initial poses: rotation N(0, 15 deg) per axis, translation N(0, (15, 15, 50) mm), as the paper's "
+             "training jitter (`sample.jitter_pose`, `SampleConfig()`).", "",
+             "| method | median ADD (mm) | median ADD / initial | AR | AR 95% CI | AR_VSD | AR_MSSD | "
+             "AR_MSPD | ADD(-S)<0.1d | med rot (deg) | med trans (mm) | improved | degraded | time (ms) |",
+             "|---|" + "---|" * 13]
+    for name, a in res["aggregates"].items():
+        lines.append(f"| {name} | {a['median_add_mm']:.1f} | {a['median_add_ratio']:.2f} | {_aggregate_cells(a)} |")
+    for name, r in res.get("selection", {}).items():
+        lines += ["", f"`{name}` returned (share of instances): " + ", ".join(f"{k} {v:.2f}" for k, v in r.items() if k != "guard")
+                  + f"; the divergence guard fired on {r['guard']:.2f}"]
+    (out / "paper_jitter.md").write_text("\n".join(lines) + "\n")
+    (out / "paper_jitter.json").write_text(json.dumps({"meta": meta, **res}, indent=1, default=float))

@@ -34,7 +34,9 @@ from .protocol import (
     QUICK_METHODS, QUICK_N, SWEEP_ITERATIONS, SWEEP_LEVEL,
 )
 from .bop_eval import main_bop
-from .report import command_line, peak_rss_mib, sanity_lines, write_iteration_report, write_sweep_report
+from .report import (
+    command_line, peak_rss_mib, sanity_lines, write_iteration_report, write_paper_jitter_report, write_sweep_report,
+)
 
 DESCRIPTION = ("Noise-level benchmark of pose refiners on full 640x480 synthetic RGB-D frames of novel meshes,\n"
                "and a before/after evaluation of a BOP results file.")
@@ -171,6 +173,42 @@ def run_sweep(frames: Sequence[Frame], methods: dict[str, Method], levels: Seque
     return {"aggregates": agg, "instances": records}
 
 
+PAPER_JITTER_TAG = 424_242  # initial-pose rng of --paper-jitter: default_rng([seed, PAPER_JITTER_TAG, i])
+
+
+def run_paper_jitter(frames: Sequence[Frame], methods: dict[str, Method], seed: int = 0, progress: bool = True) -> dict:
+    """Initial poses drawn like the paper's training jitter (sample.jitter_pose, SampleConfig()
+    defaults: rotation N(0, 15 deg) per axis, translation N(0, (15, 15, 50) mm)) instead of a
+    fixed level -> {"aggregates": {method: {... as run_sweep, + median_add_mm,
+    median_add_ratio (refined / initial ADD per instance)}}, "instances": [...]}."""
+    from tqdm import tqdm
+
+    from ..sample import SampleConfig, jitter_pose
+
+    T0s = [jitter_pose(np.random.default_rng([seed, PAPER_JITTER_TAG, f.index]), f.T_gt, SampleConfig()) for f in frames]
+    init_recs = [{**evaluate_pose(f, T0), "diameter": f.diameter, "time_s": 0.0} for f, T0 in zip(frames, T0s)]
+    per_method: dict[str, list[dict]] = {}
+    for name, method in tqdm(methods.items(), desc="paper jitter", disable=not progress, file=sys.stderr):
+        recs = []
+        for f, T0, r0 in zip(frames, T0s, init_recs):
+            if method is initial_method:
+                rec = dict(r0)
+            else:
+                P, dt, failed = _call(method, f, T0, name)
+                rec = {**evaluate_pose(f, P), "diameter": f.diameter, "time_s": dt, "failed": failed}
+            rec.update(method=name, instance=f.index, mesh=f.name)
+            recs.append(rec)
+        per_method[name] = recs
+    agg = {}
+    add0 = np.array([r["add_m"] for r in init_recs])
+    for name, recs in per_method.items():
+        a = aggregate(recs, init_recs, frames[0].size[1] if frames else 640, seed)
+        add1 = np.array([r["add_m"] for r in recs])
+        a.update(median_add_mm=float(np.median(add1) * 1000), median_add_ratio=float(np.median(add1 / np.maximum(add0, 1e-9))))
+        agg[name] = a
+    return {"aggregates": agg, "instances": [r for recs in per_method.values() for r in recs]}
+
+
 def run_iteration_sweep(frames: Sequence[Frame], level: float = SWEEP_LEVEL, iterations: Sequence[int] = SWEEP_ITERATIONS,
                         model_dir: str | Path | None = None, seed: int = 0, out: Path | None = None,
                         progress: bool = True) -> dict:
@@ -210,6 +248,8 @@ def parse_args(argv: Sequence[str] | None = None, prog: str | None = None) -> ar
     p.add_argument("--icp-tukey-k-mm", type=float, default=None, help="fixed Tukey k (default 2.5 x sensor sigma)")
     p.add_argument("--quick", action="store_true", help=f"CI size: n={QUICK_N}, levels {QUICK_LEVELS}, {QUICK_METHODS}")
     p.add_argument("--iteration-sweep", action="store_true", help="AR / time vs scflow2 iterations at one level")
+    p.add_argument("--paper-jitter", action="store_true",
+                   help="initial poses drawn like the paper's training jitter instead of the levels")
     p.add_argument("--sweep-iterations", type=int, nargs="+", default=list(SWEEP_ITERATIONS))
     p.add_argument("--sweep-level", type=float, default=SWEEP_LEVEL)
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -273,6 +313,17 @@ def selection_rates(methods: dict[str, Method]) -> dict:
     return out
 
 
+def selection_overall(methods: dict[str, Method]) -> dict:
+    """selection_rates over all levels together: {method: {chosen: share, "guard": share}}."""
+    out = {}
+    for name, m in methods.items():
+        rows = [r for rows in getattr(m, "outcomes", {}).values() for r in rows]
+        if rows:
+            out[name] = {k: sum(c == k for c, _ in rows) / len(rows) for k in CHOSEN}
+            out[name]["guard"] = sum(st == "diverged" for _, st in rows) / len(rows)
+    return out
+
+
 def main(argv: Sequence[str] | None = None, prog: str | None = None, extra_methods: dict[str, Method] | None = None) -> dict:
     """Run the noise sweep (or --iteration-sweep); `bop` as the first argument runs main_bop.
     extra_methods: more rows (name -> callable(frame, T_init) -> pose) added to the standard ones."""
@@ -302,6 +353,13 @@ def main(argv: Sequence[str] | None = None, prog: str | None = None, extra_metho
     methods.update(extra_methods or {})
     meta["methods"] = list(methods)
     meta["skipped"] = [m for m in names if m not in methods]
+    if args.paper_jitter:
+        res = run_paper_jitter(frames, methods, args.seed, progress)
+        res["selection"] = selection_overall(methods)
+        meta.update(wall_s=time.perf_counter() - t_start, peak_rss_mib=peak_rss_mib(), levels="paper jitter")
+        write_paper_jitter_report(args.out, res, meta)
+        print((args.out / "paper_jitter.md").read_text())
+        return res
     res = run_sweep(frames, methods, levels, args.seed, args.out, progress)
     res["selection"] = selection_rates(methods)
     meta.update(wall_s=time.perf_counter() - t_start, peak_rss_mib=peak_rss_mib())
