@@ -50,7 +50,8 @@ def test_one_uncroppable_object_does_not_stop_the_others(refiner, frame):
 
 @pytest.mark.parametrize("kw, match", [({"rho": 0.0}, "rho"), ({"iterations": -2}, "iterations"),
                                        ({"guard_max_shift_diameters": 0}, "guard"),
-                                       ({"guard_min_confidence": 1.5}, "confidence")])
+                                       ({"guard_min_confidence": 1.5}, "confidence"),
+                                       ({"select_margin": -0.1}, "select_margin")])
 def test_config_is_validated(kw, match):
     with pytest.raises(InputError, match=match):
         RefinerConfig(**kw)

@@ -53,6 +53,10 @@ class RefinerConfig:
     polish: PolishConfig = PolishConfig()  # depth polish after the network (polish.py)
     register: RegisterConfig = RegisterConfig()  # NN-ICP rescue of poorly scoring results (register.py)
     select_by_score: bool = True  # return the best-scoring of initial / network / polished / registered
+    # a candidate replaces the initial pose only if it scores this much higher. 0.03 measured
+    # (noise-sweep frames, 40 per level, `benchmarks/refiner_variants.py`): degraded share L30
+    # 5.0 -> 2.5 %, L50 10.0 -> 7.5 %, AR unchanged at L10-L50 (-0.1), L5 99.5 -> 98.9
+    select_margin: float = 0.03
     guard: bool = True  # keep the initial pose when the refined one is implausible
     guard_max_shift_diameters: float = 1.0  # moved further than this x the object diameter
     guard_max_rotation_deg: float = 90.0
@@ -68,6 +72,8 @@ class RefinerConfig:
             raise InputError(f"RefinerConfig.iterations must be None or an int in [0, {MAX_ITERATIONS}], got {self.iterations!r}.")
         if self.guard_max_shift_diameters <= 0 or self.guard_max_rotation_deg <= 0:
             raise InputError("RefinerConfig guard thresholds must be positive.")
+        if not 0.0 <= self.select_margin < 1.0:
+            raise InputError(f"RefinerConfig.select_margin must be in [0, 1), got {self.select_margin}.")
         if not 0.0 <= self.guard_min_confidence < 1.0:
             raise InputError(f"RefinerConfig.guard_min_confidence must be in [0, 1), got {self.guard_min_confidence}.")
 
@@ -226,7 +232,8 @@ class PoseRefiner:
         """Section 2, step 7: score the initial and the network pose against the observed depth,
         polish the better one; if the best score is still below config.register.rescue_below,
         register the best pose by nearest-neighbour ICP (register.py); return the best-scoring
-        candidate (ties keep the earlier one, so the initial pose wins a tie). Renders are
+        candidate (ties keep the earlier one, so the initial pose wins a tie; a candidate that
+        beats the initial pose by less than config.select_margin does not replace it). Renders are
         shared: the initial pose's score reads the crop render made before the loop, the
         polish and the registration start from the render their pose was scored with.
         -> (pose, score, chosen, timings_ms)."""
@@ -263,6 +270,8 @@ class PoseRefiner:
             if reg.status is PolishStatus.OK:
                 add("registered", reg.pose, j)
             j = int(np.argmax(scores))
+        if j and scores[j] < scores[0] + self.config.select_margin:
+            j = 0  # not clearly better than the input: keep it
         t3 = time.perf_counter()
         return cands[j].copy(), float(scores[j]), names[j], {
             "score_ms": (t1 - t0) * 1e3, "polish_ms": (t2 - t1) * 1e3, "register_ms": (t3 - t2) * 1e3}
