@@ -60,16 +60,18 @@ def bench_refine(model_dir=None, repeats: int = 20, iterations: int = 8) -> dict
     folder = model_dir or default_model_dir()
     f = sample_frame(0)
     out: dict = {"iterations": iterations, "repeats": repeats, "settings": {}}
-    levels = {"all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL, "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC}
-    for threads in (1, 2):
-        for level_name, level in levels.items():
-            manifest = load_manifest(folder)
-            ref = PoseRefiner(folder, Graphs(folder, manifest, threads=threads, opt_level=level), manifest,
-                              PoseRefiner.from_onnx.__defaults__[-1])
-            ref.refine(f.rgb, f.depth, f.K, f.mesh, f.T_init, iterations=iterations)  # warm-up
-            runs = [ref.refine(f.rgb, f.depth, f.K, f.mesh, f.T_init, iterations=iterations).timings_ms for _ in range(repeats)]
-            med = {k: float(np.median([r[k] for r in runs])) for k in runs[0]}
-            out["settings"][f"threads={threads},opt={level_name}"] = med
+    ALL, BASIC = ort.GraphOptimizationLevel.ORT_ENABLE_ALL, ort.GraphOptimizationLevel.ORT_ENABLE_BASIC
+    # the default (one shared pool) must be made first: onnxruntime fixes it per process
+    settings = [("default", None, ALL), ("threads=1,opt=all", 1, ALL), ("threads=1,opt=basic", 1, BASIC),
+                ("threads=2,opt=all", 2, ALL)]
+    for name, threads, level in settings:
+        manifest = load_manifest(folder)
+        graphs = Graphs(folder, manifest, threads=threads, opt_level=level)
+        ref = PoseRefiner(folder, graphs, manifest, PoseRefiner.from_onnx.__defaults__[-1])
+        ref.refine(f.rgb, f.depth, f.K, f.mesh, f.T_init, iterations=iterations)  # warm-up
+        runs = [ref.refine(f.rgb, f.depth, f.K, f.mesh, f.T_init, iterations=iterations).timings_ms for _ in range(repeats)]
+        med = {k: float(np.median([r[k] for r in runs])) for k in runs[0]}
+        out["settings"][f"{name} ({graphs.threads})"] = med
     ref = PoseRefiner.from_onnx(folder)
     poses = [f.T_init] * 8
     ref.refine_many(f.rgb, f.depth, f.K, [f.mesh] * 8, poses, iterations=iterations)

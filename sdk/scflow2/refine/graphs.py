@@ -5,6 +5,8 @@ and static shapes against the manifest, so a mismatch fails at load time, never 
 from __future__ import annotations
 
 import hashlib
+import os
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -15,7 +17,31 @@ from ..errors import ModelLoadError
 from .manifest import GRAPH_NAMES, Manifest
 
 
-DEFAULT_THREADS = 1  # measured fastest on the 2-core target (2 threads: 102 vs 60 ms a refine)
+# threads=None (default): every session of the process shares ONE onnxruntime thread pool of
+# min(2, cores) threads. Measured on the 2-core target, refine at 8 iterations: 58-60 ms shared
+# pool of 2, 68-71 ms one thread per session, 108 ms two threads per session (each session's
+# spinning pool fights the others and numpy). threads=N: per-session pools of N threads.
+SHARED_POOL_THREADS = min(2, os.cpu_count() or 1)
+_SHARED_POOL: dict = {"ready": None, "per_session_made": False}  # ready: None = not tried, True / False
+_SHARED_POOL_LOCK = threading.Lock()
+
+
+def _shared_pool() -> bool:
+    """Create the process-wide thread pool once. It must precede every other session of the
+    process (measured: created after one, the shared sessions ran 1.9x slower), so once a
+    per-session pool has been made here it is not attempted and sessions get 1 thread each."""
+    with _SHARED_POOL_LOCK:
+        if _SHARED_POOL["ready"] is None and _SHARED_POOL["per_session_made"]:
+            _SHARED_POOL["ready"] = False
+        if _SHARED_POOL["ready"] is None:
+            try:
+                from onnxruntime.capi import _pybind_state
+
+                _pybind_state.set_global_thread_pool_sizes(SHARED_POOL_THREADS, 1)
+                _SHARED_POOL["ready"] = True
+            except Exception:  # older/newer onnxruntime or environment already created
+                _SHARED_POOL["ready"] = False
+        return bool(_SHARED_POOL["ready"])
 
 
 @dataclass(frozen=True)
@@ -53,8 +79,12 @@ def _session(path: Path, spec, providers, threads: int | None, opt_level) -> ort
         raise ModelLoadError(f"graph file {path} does not match the manifest's sha256 (truncated or replaced?); re-export.")
     so = ort.SessionOptions()
     so.graph_optimization_level = opt_level
-    so.intra_op_num_threads = threads or DEFAULT_THREADS
-    so.inter_op_num_threads = 1
+    if threads is None and _shared_pool():
+        so.use_per_session_threads = False
+    else:
+        so.intra_op_num_threads = threads or 1
+        so.inter_op_num_threads = 1
+        _SHARED_POOL["per_session_made"] = True
     try:
         sess = ort.InferenceSession(data, so, providers=providers)
     except Exception as exc:  # onnxruntime raises several types for corrupt graphs
@@ -83,6 +113,7 @@ class Graphs:
         if bad:
             raise ModelLoadError(f"execution provider(s) {bad} are not available in this onnxruntime "
                                  f"(available: {available}); pass providers=['CPUExecutionProvider'].")
+        self.threads = f"per-session pools of {threads}" if threads is not None else None
         self.sessions = {g: _session(Path(folder) / manifest.graphs[g].file, manifest.graphs[g], providers, threads, opt_level)
                          for g in GRAPH_NAMES}
         names = [o.name for o in self.sessions["iteration"].get_outputs()]
@@ -91,6 +122,9 @@ class Graphs:
             raise ModelLoadError(f"iteration graph outputs {names} are not the ones this SDK reads "
                                  f"({sorted(_ITERATION_FIELDS)}, confidence optional); re-export the model.")
         self._iteration_names = names
+        if self.threads is None:
+            self.threads = (f"shared pool of {SHARED_POOL_THREADS}" if _SHARED_POOL["ready"]
+                            else "per-session pools of 1 (the shared pool must come first in the process)")
 
     def encode(self, real_rgb, real_xyz, ren_rgb, ren_xyz) -> EncoderOut:
         c0, c1, c2, h0, inp = self.sessions["encoder"].run(

@@ -129,9 +129,10 @@ class PoseRefiner:
 
     @classmethod
     def from_onnx(cls, folder, providers=None, threads: int | None = None, config: RefinerConfig = RefinerConfig()):
-        """folder: a model folder (manifest.json + three graphs); threads: onnxruntime intra-op
-        threads (default 1: fastest measured on 2 cores); providers: onnxruntime providers.
-        Raises ModelLoadError."""
+        """folder: a model folder (manifest.json + three graphs); threads: None (default) = all
+        sessions of the process share one onnxruntime pool of min(2, cores) threads (fastest
+        measured on 2 cores; see refine/graphs.py), N = each session gets its own N threads;
+        providers: onnxruntime providers. Raises ModelLoadError."""
         manifest = load_manifest(Path(folder))
         return cls(folder, Graphs(Path(folder), manifest, providers, threads), manifest, config)
 
