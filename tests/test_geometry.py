@@ -113,6 +113,13 @@ def test_depth_to_xyz_pixel_centres(K_vga):
     xyz = depth_to_xyz(depth, K_vga)
     np.testing.assert_allclose(xyz[242, 325], [(325 - 325.3) / 572.4, 0.0, 1.0], atol=1e-7)
     assert np.all(xyz[10, 20] == 0) and np.all(xyz[0, 0] == 0)
+    # every pixel: the back-projection of (u, v) at its depth, also for a skewed K
+    rng = np.random.default_rng(3)
+    d = rng.uniform(0.3, 2.0, (30, 40))
+    K = np.array([[500.0, 2.0, 19.5], [0, 480.0, 14.5], [0, 0, 1]])
+    v, u = np.mgrid[0:30, 0:40]
+    uv = np.stack([u.ravel(), v.ravel()], 1).astype(np.float64)
+    np.testing.assert_allclose(depth_to_xyz(d, K).reshape(-1, 3), backproject(K, uv, d.ravel()), atol=1e-12)
 
 
 def test_scale_intrinsics_maps_cell_centres(K_vga):

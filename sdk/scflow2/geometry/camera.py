@@ -48,7 +48,14 @@ def depth_to_xyz(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     depth is invalid)."""
     h, w = depth.shape
     d = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float64)
-    return pixel_rays(K, h, w) * d[..., None]
+    K = np.asarray(K, np.float64)
+    y = (np.arange(h, dtype=np.float64) - K[1, 2]) / K[1, 1]  # K^-1 [u, v, 1] for upper-triangular K
+    x = (np.arange(w, dtype=np.float64)[None, :] - K[0, 2] - K[0, 1] * y[:, None]) / K[0, 0]
+    out = np.empty((h, w, 3))
+    out[..., 0] = x * d
+    out[..., 1] = y[:, None] * d
+    out[..., 2] = d
+    return out
 
 
 def scale_intrinsics(K: np.ndarray, stride: int) -> np.ndarray:

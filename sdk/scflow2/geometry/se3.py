@@ -176,10 +176,16 @@ def rot6d_to_matrix(r6: np.ndarray) -> np.ndarray:
     r6 = np.asarray(r6, dtype=np.float64)
     a, b = r6[..., :3], r6[..., 3:]
     x = a / np.maximum(np.linalg.norm(a, axis=-1, keepdims=True), 1e-8)  # clamps as the torch twin does
-    z = np.cross(x, b)
+    z = _cross3(x, b)
     z = z / np.maximum(np.linalg.norm(z, axis=-1, keepdims=True), 1e-8)
-    y = np.cross(z, x)
+    y = _cross3(z, x)
     return np.stack([x, y, z], -1)
+
+
+def _cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b over the last axis (np.cross costs ~10x more at these sizes)."""
+    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1], a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], -1)
 
 
 def matrix_to_rot6d(R: np.ndarray) -> np.ndarray:
