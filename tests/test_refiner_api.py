@@ -51,7 +51,7 @@ def test_one_uncroppable_object_does_not_stop_the_others(refiner, frame):
 @pytest.mark.parametrize("kw, match", [({"rho": 0.0}, "rho"), ({"iterations": -2}, "iterations"),
                                        ({"guard_max_shift_diameters": 0}, "guard"),
                                        ({"guard_min_confidence": 1.5}, "confidence"),
-                                       ({"select_margin": -0.1}, "select_margin")])
+                                       ({"select_margin": -0.1}, "select_margin"), ({"passes": 0}, "passes")])
 def test_config_is_validated(kw, match):
     with pytest.raises(InputError, match=match):
         RefinerConfig(**kw)
@@ -104,3 +104,18 @@ def test_registration_rescue_only_adds_a_better_candidate(frame):
     b = off.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0)
     assert a.score >= b.score and a.timings_ms["register_ms"] > 0.5 and b.timings_ms["register_ms"] < 0.5
     assert b.chosen != "registered" and a.chosen in ("initial", "network", "polished", "registered")
+
+
+def test_two_passes_continue_from_the_first(frame):
+    """passes=2: a second crop and render at the first pass's pose, iterations more poses."""
+    from scflow2.geometry import perturb_pose
+
+    T0 = perturb_pose(frame.T_init, 15.0, 0.015, np.random.default_rng(8))
+    d = scflow2.default_model_dir()
+    one = PoseRefiner.from_onnx(d, config=RefinerConfig(select_by_score=False)).refine(
+        frame.rgb, frame.depth, frame.K, frame.mesh, T0, iterations=3)
+    two = PoseRefiner.from_onnx(d, config=RefinerConfig(select_by_score=False, passes=2)).refine(
+        frame.rgb, frame.depth, frame.K, frame.mesh, T0, iterations=3)
+    assert len(one.poses) == 4 and len(two.poses) == 7
+    np.testing.assert_allclose(two.poses[3], one.poses[3], atol=1e-9)  # pass 1 is the same
+    assert not np.allclose(two.poses[4], two.poses[3]) and two.timings_ms["crop_render_passes"] > 0

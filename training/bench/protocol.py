@@ -10,7 +10,8 @@ QUICK_N = 4
 DEFAULT_N = 50
 # network: the network's pose as is; polish: depth polish + score selection from the initial
 # pose (no network); scflow2: the product default (network, polish, score selection)
-DEFAULT_METHODS = ("initial", "network", "polish", "polish+register", "scflow2", "icp", "gicp", "scflow2+icp")
+DEFAULT_METHODS = ("initial", "network", "polish", "polish+register", "scflow2", "scflow2-2pass", "icp", "gicp",
+                   "scflow2+icp")
 QUICK_METHODS = ("initial", "scflow2")
 ICP_METHODS = ("icp", "gicp", "scflow2+icp")
 SWEEP_ITERATIONS = (1, 2, 4, 6, 8)

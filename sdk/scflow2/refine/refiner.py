@@ -50,6 +50,12 @@ class RefinerConfig:
 
     rho: float = 1.1
     iterations: int | None = None
+    # network passes: pass k > 1 re-crops and re-renders at the previous pass's pose and runs
+    # `iterations` more. Measured (40 noise-sweep frames, step-8048 model, network only, 8
+    # iterations in all): one pass of 8 -> AR 59.0 / 23.6 at L30 / L50, two passes of 4 -> 69.9 /
+    # 40.1; full pipeline one vs two passes of 4: L10 99.2 / 98.7, L30 81.6 / 82.7, L50 40.1 /
+    # 52.2, at ~1.6x the time. Default 1 (speed).
+    passes: int = 1
     polish: PolishConfig = PolishConfig()  # depth polish after the network (polish.py)
     register: RegisterConfig = RegisterConfig()  # NN-ICP rescue of poorly scoring results (register.py)
     select_by_score: bool = True  # return the best-scoring of initial / network / polished / registered
@@ -68,6 +74,8 @@ class RefinerConfig:
     def __post_init__(self):
         if not (0.5 <= self.rho <= 4.0):
             raise InputError(f"RefinerConfig.rho must be in [0.5, 4] (crop side / object extent), got {self.rho}.")
+        if not (isinstance(self.passes, int) and 1 <= self.passes <= 4):
+            raise InputError(f"RefinerConfig.passes must be an int in [1, 4], got {self.passes!r}.")
         if self.iterations is not None and not (isinstance(self.iterations, int) and 0 <= self.iterations <= MAX_ITERATIONS):
             raise InputError(f"RefinerConfig.iterations must be None or an int in [0, {MAX_ITERATIONS}], got {self.iterations!r}.")
         if self.guard_max_shift_diameters <= 0 or self.guard_max_rotation_deg <= 0:
@@ -81,7 +89,7 @@ class RefinerConfig:
 @dataclass(frozen=True)
 class RefineResult:
     """pose: (4, 4) float64 T_cam_obj, metres; poses: the pose after every iteration
-    (poses[0] is the initial pose, then one per network iteration); score: the depth/edge
+    (poses[0] is the initial pose, then one per network iteration of every pass); score: the depth/edge
     agreement in [0, 1] of the returned pose (score.pose_score); chosen: which candidate was
     returned ("initial", "network", "polished" or "registered"); confidence: the network's own confidence
     after its last iteration (mean Gauss-Newton weight over the valid grid cells, in (0, 1);
@@ -213,6 +221,15 @@ class PoseRefiner:
         if run:
             self._loop([preps[i] for i in run], n_iter, [trajectories[i] for i in run], stage,
                        [confidences[i] for i in run])
+        for _ in range(self.config.passes - 1 if n_iter else 0):  # re-crop, re-render at the last pose
+            t1 = time.perf_counter()
+            again = [(i, self._prepare(rgb, depth, K, prepared_meshes[i], trajectories[i][-1])) for i in run
+                     if np.all(np.isfinite(trajectories[i][-1])) and trajectories[i][-1][2, 3] > 1e-3]
+            again = [(i, q) for i, q in again if q.status in (Status.OK, Status.NO_DEPTH)]
+            stage["crop_render_passes"] = stage.get("crop_render_passes", 0.0) + time.perf_counter() - t1
+            if again:
+                self._loop([q for _, q in again], n_iter, [trajectories[i] for i, _ in again], stage,
+                           [confidences[i] for i, _ in again])
         t["loop"] = time.perf_counter()
         results = []
         for i, p in enumerate(preps):
