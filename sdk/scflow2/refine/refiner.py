@@ -66,10 +66,11 @@ class RefinerConfig:
     guard: bool = True  # keep the initial pose when the refined one is implausible
     guard_max_shift_diameters: float = 1.0  # moved further than this x the object diameter
     guard_max_rotation_deg: float = 90.0
-    # network confidence (mean GN weight, last iteration) below this: diverged. 0.02 measured on
-    # 240 noise-sweep cases (step-8048 model): fires on 6 %, of which 60 % made the pose worse, none
-    # refined to ADD < 0.1 d (confidence AUC for "made worse" 0.80). Re-measure for a new model.
-    guard_min_confidence: float = 0.02
+    # network confidence (mean GN weight, last iteration) below this: diverged. Calibrated per model
+    # with `python benchmarks/confidence_study.py` (240 noise-sweep cases, L5-L50, network only);
+    # for the bundled step-15500 model: AUC 0.86 for "made the pose worse"; 0.015 fires on 7.9 %,
+    # of which 10 of 19 made the pose worse and none refined to ADD < 0.1 d.
+    guard_min_confidence: float = 0.015
 
     def __post_init__(self):
         if not (0.5 <= self.rho <= 4.0):
