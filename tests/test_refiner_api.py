@@ -119,3 +119,42 @@ def test_two_passes_continue_from_the_first(frame):
     assert len(one.poses) == 4 and len(two.poses) == 7
     np.testing.assert_allclose(two.poses[3], one.poses[3], atol=1e-9)  # pass 1 is the same
     assert not np.allclose(two.poses[4], two.poses[3]) and two.timings_ms["crop_render_passes"] > 0
+
+
+@pytest.mark.parametrize("order, first, second", [
+    ("default_then_threads", "shared pool of", "not applied"),
+    ("threads_then_default", "per-session pools of 1", "per-session pools of 1 (the shared pool must come first"),
+])
+def test_thread_pool_modes_in_a_fresh_process(order, first, second):
+    """The process-wide onnxruntime pool: made by the first default refiner; explicit threads
+    before it give per-session pools; either way both refiners load and refine."""
+    import subprocess
+    import sys
+    import textwrap
+
+    a, b = ("None", "1") if order == "default_then_threads" else ("1", "None")
+    code = textwrap.dedent(f"""
+        import scflow2
+        from scflow2.demo import sample_frame
+        f = sample_frame(0)
+        out = []
+        for threads in ({a}, {b}):
+            ref = scflow2.PoseRefiner.from_onnx(scflow2.default_model_dir(), threads=threads)
+            ref.refine(f.rgb, f.depth, f.K, f.mesh, f.T_init)
+            out.append(ref.graphs.threads)
+        print("|".join(out))
+    """)
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    got_first, got_second = res.stdout.strip().splitlines()[-1].split("|")
+    assert got_first.startswith(first) and second in got_second, (got_first, got_second)
+
+
+def test_bench_refine_compares_settings_in_subprocesses():
+    from scflow2.bench import SETTINGS, bench_refine
+
+    out = bench_refine(repeats=1, iterations=1)
+    assert len(out["settings"]) == len(SETTINGS) and out["refine_many_8_ms"] > 0
+    default = next(v for k, v in out["settings"].items() if k.startswith("default"))
+    assert default["total"] > 0 and "iterations" in default
+    assert any("per-session pools of 2" in k for k in out["settings"])  # a fresh process each

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import time
 
 import numpy as np
@@ -47,9 +48,28 @@ def bench_render(faces: int = 100_000, repeats: int = 30, threads: int = 1) -> d
     }
 
 
-def bench_refine(model_dir=None, repeats: int = 20, iterations: int = 8) -> dict:
-    """Median end-to-end `refine` on the 640x480 demo frame with the stage breakdown, for
-    several onnxruntime settings, and `refine_many` throughput for 8 objects."""
+SETTINGS = {"default": (None, "all"), "threads=1,opt=all": (1, "all"), "threads=1,opt=basic": (1, "basic"),
+            "threads=2,opt=all": (2, "all")}
+
+
+def bench_refine(model_dir=None, repeats: int = 20, iterations: int = 8, setting: str | None = None) -> dict:
+    """Median end-to-end `refine` on the 640x480 demo frame with the stage breakdown, and
+    `refine_many` throughput for 8 objects. setting: one of SETTINGS, measured in this process;
+    None = every setting, each in a fresh subprocess (onnxruntime's thread pools are fixed per
+    process: the default shared pool and per-session pools cannot be compared in one)."""
+    if setting is None:
+        import subprocess
+        import sys
+
+        out: dict = {"iterations": iterations, "repeats": repeats, "settings": {}}
+        for name in SETTINGS:
+            cmd = [sys.executable, "-c", "import json, sys; from scflow2.bench import bench_refine; "
+                   f"print(json.dumps(bench_refine({str(model_dir) if model_dir else None!r}, {repeats}, {iterations}, {name!r})))"]
+            res = json.loads(subprocess.run(cmd, capture_output=True, text=True, check=True).stdout.strip().splitlines()[-1])
+            out["settings"][f"{name} ({res['threads']})"] = res["refine_ms"]
+            if name == "default":
+                out.update(refine_many_8_ms=res["refine_many_8_ms"], refine_many_objects_per_s=res["refine_many_objects_per_s"])
+        return out
     import onnxruntime as ort
 
     from . import PoseRefiner, default_model_dir
@@ -57,22 +77,17 @@ def bench_refine(model_dir=None, repeats: int = 20, iterations: int = 8) -> dict
     from .refine.graphs import Graphs
     from .refine.manifest import load_manifest
 
+    threads, level = SETTINGS[setting]
+    levels = {"all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL, "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC}
     folder = model_dir or default_model_dir()
     f = sample_frame(0)
-    out: dict = {"iterations": iterations, "repeats": repeats, "settings": {}}
-    ALL, BASIC = ort.GraphOptimizationLevel.ORT_ENABLE_ALL, ort.GraphOptimizationLevel.ORT_ENABLE_BASIC
-    # the default (one shared pool) must be made first: onnxruntime fixes it per process
-    settings = [("default", None, ALL), ("threads=1,opt=all", 1, ALL), ("threads=1,opt=basic", 1, BASIC),
-                ("threads=2,opt=all", 2, ALL)]
-    for name, threads, level in settings:
-        manifest = load_manifest(folder)
-        graphs = Graphs(folder, manifest, threads=threads, opt_level=level)
-        ref = PoseRefiner(folder, graphs, manifest, PoseRefiner.from_onnx.__defaults__[-1])
-        ref.refine(f.rgb, f.depth, f.K, f.mesh, f.T_init, iterations=iterations)  # warm-up
-        runs = [ref.refine(f.rgb, f.depth, f.K, f.mesh, f.T_init, iterations=iterations).timings_ms for _ in range(repeats)]
-        med = {k: float(np.median([r[k] for r in runs])) for k in runs[0]}
-        out["settings"][f"{name} ({graphs.threads})"] = med
-    ref = PoseRefiner.from_onnx(folder)
+    manifest = load_manifest(folder)
+    graphs = Graphs(folder, manifest, threads=threads, opt_level=levels[level])
+    ref = PoseRefiner(folder, graphs, manifest, PoseRefiner.from_onnx.__defaults__[-1])
+    ref.refine(f.rgb, f.depth, f.K, f.mesh, f.T_init, iterations=iterations)  # warm-up
+    runs = [ref.refine(f.rgb, f.depth, f.K, f.mesh, f.T_init, iterations=iterations).timings_ms for _ in range(repeats)]
+    out = {"setting": setting, "threads": graphs.threads, "iterations": iterations,
+           "refine_ms": {k: float(np.median([r[k] for r in runs])) for k in runs[0]}}
     poses = [f.T_init] * 8
     ref.refine_many(f.rgb, f.depth, f.K, [f.mesh] * 8, poses, iterations=iterations)
     times = []

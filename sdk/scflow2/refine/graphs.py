@@ -20,7 +20,8 @@ from .manifest import GRAPH_NAMES, Manifest
 # threads=None (default): every session of the process shares ONE onnxruntime thread pool of
 # min(2, cores) threads. Measured on the 2-core target, refine at 8 iterations: 58-60 ms shared
 # pool of 2, 68-71 ms one thread per session, 108 ms two threads per session (each session's
-# spinning pool fights the others and numpy). threads=N: per-session pools of N threads.
+# spinning pool fights the others and numpy). threads=N: per-session pools of N threads, as long
+# as no shared pool exists in the process (onnxruntime then refuses them; the shared one is used).
 SHARED_POOL_THREADS = min(2, os.cpu_count() or 1)
 _SHARED_POOL: dict = {"ready": None, "per_session_made": False}  # ready: None = not tried, True / False
 _SHARED_POOL_LOCK = threading.Lock()
@@ -79,7 +80,9 @@ def _session(path: Path, spec, providers, threads: int | None, opt_level) -> ort
         raise ModelLoadError(f"graph file {path} does not match the manifest's sha256 (truncated or replaced?); re-export.")
     so = ort.SessionOptions()
     so.graph_optimization_level = opt_level
-    if threads is None and _shared_pool():
+    if (threads is None and _shared_pool()) or _SHARED_POOL["ready"]:
+        # once the shared pool exists onnxruntime refuses per-session pools: threads=N is then
+        # served by the shared pool (Graphs.threads says so)
         so.use_per_session_threads = False
     else:
         so.intra_op_num_threads = threads or 1
@@ -113,7 +116,7 @@ class Graphs:
         if bad:
             raise ModelLoadError(f"execution provider(s) {bad} are not available in this onnxruntime "
                                  f"(available: {available}); pass providers=['CPUExecutionProvider'].")
-        self.threads = f"per-session pools of {threads}" if threads is not None else None
+        self.threads = None
         self.sessions = {g: _session(Path(folder) / manifest.graphs[g].file, manifest.graphs[g], providers, threads, opt_level)
                          for g in GRAPH_NAMES}
         names = [o.name for o in self.sessions["iteration"].get_outputs()]
@@ -122,9 +125,12 @@ class Graphs:
             raise ModelLoadError(f"iteration graph outputs {names} are not the ones this SDK reads "
                                  f"({sorted(_ITERATION_FIELDS)}, confidence optional); re-export the model.")
         self._iteration_names = names
-        if self.threads is None:
-            self.threads = (f"shared pool of {SHARED_POOL_THREADS}" if _SHARED_POOL["ready"]
-                            else "per-session pools of 1 (the shared pool must come first in the process)")
+        if _SHARED_POOL["ready"]:
+            self.threads = f"shared pool of {SHARED_POOL_THREADS}" + (
+                f" (threads={threads} not applied: a shared pool already serves this process)" if threads else "")
+        else:
+            self.threads = f"per-session pools of {threads or 1}" + (
+                "" if threads else " (the shared pool must come first in the process)")
 
     def encode(self, real_rgb, real_xyz, ren_rgb, ren_xyz) -> EncoderOut:
         c0, c1, c2, h0, inp = self.sessions["encoder"].run(
