@@ -31,9 +31,9 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
-from ..geometry.se3 import se3_act
+from ..geometry.camera import backproject
 from ..render import PreparedMesh, RenderResult, render_strided
-from .polish import PolishConfig, PolishResult, PolishStatus, _weights, point_to_plane_step
+from .polish import PolishConfig, PolishResult, PolishStatus, _moved, _weights, point_to_plane_step
 
 
 @dataclass(frozen=True)
@@ -83,8 +83,7 @@ def _scene_points(depth: np.ndarray, K: np.ndarray, mask: np.ndarray, T: np.ndar
     sel = region & sub & (depth > 0) & (np.abs(depth - T[2, 3]) < diameter)
     v, u = np.nonzero(sel)
     z = depth[v, u]
-    pts = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 1)
-    return pts.astype(np.float32)
+    return backproject(K, np.stack([u, v], 1).astype(np.float64), z).astype(np.float32)
 
 
 def register_pose(
@@ -154,7 +153,7 @@ def register_pose(
             steps += 1
             if size < cfg.min_step_m:
                 break
-    moved = float(np.linalg.norm(se3_act(T, mesh.bbox_corners) - se3_act(T0, mesh.bbox_corners), axis=1).max())
+    moved, _ = _moved(mesh, K, T0, T)
     if not np.all(np.isfinite(T)) or moved > cfg.max_motion_frac * mesh.diameter:
         return fail(PolishStatus.DIVERGED, steps)
     return PolishResult(T, steps, float(inl.mean()), float(np.sqrt(np.average(r * r, weights=np.maximum(wt, 1e-12)))), 1,
