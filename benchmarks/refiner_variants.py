@@ -5,21 +5,25 @@ rates per level, and how often the divergence guard fired.
     python benchmarks/refiner_variants.py MODEL_DIR LEVELS N VARIANTS_JSON
     python benchmarks/refiner_variants.py sdk/scflow2/models/default 10,30,40,50 40 \
         '{"noreg": {"register": {"enabled": false}}, "default": {}}'
+    python benchmarks/refiner_variants.py sdk/scflow2/models/default paper 64 '{...}'
 
-VARIANTS_JSON maps a name to RefinerConfig keyword arguments; "register" and "polish" take
-the keyword arguments of RegisterConfig / PolishConfig.
+LEVELS "paper": initial poses drawn like the paper's training jitter (bench_noise --paper-jitter);
+then ADD < 0.1 d recall and median ADD are printed too.
+
+VARIANTS_JSON maps a name to RefinerConfig keyword arguments; "register", "polish" and
+"hypotheses" take the keyword arguments of RegisterConfig / PolishConfig / HypothesisConfig.
 """
 
 import json
 import sys
 from pathlib import Path
 
-from scflow2 import PolishConfig, RefinerConfig, RegisterConfig
+from scflow2 import HypothesisConfig, PolishConfig, RefinerConfig, RegisterConfig
 from scflow2_training.bench.frames import make_frames, zoo_sources
 from scflow2_training.bench.methods import Scflow2Method, initial_method
-from scflow2_training.bench.sweep import run_sweep
+from scflow2_training.bench.sweep import run_paper_jitter, run_sweep
 
-NESTED = {"register": RegisterConfig, "polish": PolishConfig}
+NESTED = {"register": RegisterConfig, "polish": PolishConfig, "hypotheses": HypothesisConfig}
 
 
 def main(model: str, levels: str, n: str, variants: str) -> None:
@@ -28,6 +32,15 @@ def main(model: str, levels: str, n: str, variants: str) -> None:
     for name, kw in json.loads(variants).items():
         kw = {k: NESTED[k](**v) if k in NESTED else v for k, v in kw.items()}
         methods[name] = Scflow2Method(model, config=RefinerConfig(**kw))
+    if levels == "paper":
+        res = run_paper_jitter(frames, methods, progress=False)
+        for name, a in res["aggregates"].items():
+            recs = [r for r in res["instances"] if r["method"] == name]
+            recall = sum(r["add_m"] < 0.1 * r["diameter"] for r in recs) / len(recs)
+            print(name.ljust(14), f"AR {a['ar'] * 100:5.1f} ADD<0.1d {recall * 100:5.1f} % median ADD {a['median_add_mm']:.1f} mm"
+                  f" t median {a['median_time_ms']:.0f} ms mean {1e3 * sum(r['time_s'] for r in recs) / len(recs):.0f} ms"
+                  f" deg {a.get('degraded', 0) * 100:4.1f}")
+        return
     res = run_sweep(frames, methods, [float(x) for x in levels.split(",")], progress=False)
     for name in methods:
         print(name.ljust(14), " ".join(

@@ -63,3 +63,16 @@ def test_bundled_trajectory_matches_torch(trained):
     with torch.no_grad():
         poses = model(batch, iters=8)["poses"]
     assert_trajectory_matches(res.poses, poses, C)
+
+
+def test_evaluate_command_validates_a_checkpoint(trained, tmp_path, capsys):
+    """`python -m scflow2_training.evaluate CKPT --n N`: the committed default refines held-out
+    samples (median ADD falls) and the line names the checkpoint and its step."""
+    import re
+
+    from scflow2_training.evaluate import main
+
+    main([str(CHECKPOINT), "--n", "8", "--zoo", "200", "--registry-cache", str(tmp_path / "none")])
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    m = re.search(r"\(step (\d+)\): median ADD ([\d.]+) -> ([\d.]+) mm", line)
+    assert m and int(m.group(1)) == trained[1]["step"] and float(m.group(3)) < float(m.group(2))

@@ -158,3 +158,73 @@ def test_bench_refine_compares_settings_in_subprocesses():
     default = next(v for k, v in out["settings"].items() if k.startswith("default"))
     assert default["total"] > 0 and "iterations" in default
     assert any("per-session pools of 2" in k for k in out["settings"])  # a fresh process each
+
+
+def test_rotated_starts_are_rigid_rotations_about_the_object_origin():
+    from scflow2.geometry import rotation_angle_deg
+    from scflow2.refine.hypotheses import rotated_starts
+
+    T = make_pose(np.eye(3), np.array([0.02, -0.01, 0.6]))
+    starts = rotated_starts(T, 30.0)
+    assert len(starts) == 6
+    for H in starts:
+        np.testing.assert_allclose(H[:3, :3] @ H[:3, :3].T, np.eye(3), atol=1e-12)
+        np.testing.assert_allclose(H[:3, 3], T[:3, 3])  # rotation about the (centred) object's origin
+        assert abs(rotation_angle_deg(H[:3, :3] @ T[:3, :3].T) - 30.0) < 1e-9
+    assert len({np.round(H, 9).tobytes() for H in starts}) == 6
+
+
+@pytest.mark.parametrize("kw, match", [({"below": 1.5}, "below"), ({"accept_min": -0.1}, "accept_min"),
+                                       ({"angle_deg": 0.0}, "angle_deg"), ({"passes": 0}, "passes")])
+def test_hypothesis_config_is_validated(kw, match):
+    from scflow2 import HypothesisConfig
+
+    with pytest.raises(InputError, match=match):
+        HypothesisConfig(**kw)
+
+
+def test_hypotheses_rescue_only_replaces_a_pose_with_a_clearly_better_one(frame):
+    """Never triggered (below = 0): exactly the result without the rescue. Forced (below = 1,
+    accept_min = 0): it runs (its time is reported) and the returned score is never lower;
+    refine_many of the same object twice gives refine's result for each (batched rescue)."""
+    from scflow2 import HypothesisConfig
+    from scflow2.geometry import perturb_pose
+
+    d = scflow2.default_model_dir()
+    make = lambda **kw: PoseRefiner.from_onnx(d, config=RefinerConfig(hypotheses=HypothesisConfig(**kw)))  # noqa: E731
+    off, never, forced = make(enabled=False), make(below=0.0), make(below=1.0, accept_min=0.0)
+    for seed in (3, 4):
+        T0 = perturb_pose(frame.T_init, 30.0, 0.02, np.random.default_rng(seed))
+        a, b, c = (r.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0) for r in (off, never, forced))
+        np.testing.assert_array_equal(a.pose, b.pose)
+        assert "hypotheses_network_ms" not in a.timings_ms and c.timings_ms["hypotheses_network_ms"] > 0
+        assert c.score >= a.score - 1e-12 and np.all(np.isfinite(c.pose))
+        assert c.chosen in ("initial", "network", "polished", "registered", "hypothesis")
+        many = forced.refine_many(frame.rgb, frame.depth, frame.K, [frame.mesh, frame.mesh], [T0, T0])
+        for m in many:  # batched onnxruntime numerics differ by ~1e-7, the NN registration can grow that
+            assert m.chosen == c.chosen
+            np.testing.assert_allclose(m.pose, c.pose, atol=2e-4)
+
+
+def test_hypotheses_rescue_a_wrong_basin(frame):
+    """Demo frame, start 35 deg / 20 mm off the ground truth (seed 3): without the rescue the
+    refiner ends in a wrong basin (ADD > 0.1 d); with it (the default) a rotated start wins
+    and reaches ADD < 0.1 d. Across seeds 0-9 it never turns a success into a failure."""
+    from scflow2 import HypothesisConfig
+    from scflow2.geometry import perturb_pose
+
+    d = scflow2.default_model_dir()
+    on = PoseRefiner.from_onnx(d)
+    off = PoseRefiner.from_onnx(d, config=RefinerConfig(hypotheses=HypothesisConfig(enabled=False)))
+    pm = on.prepare_mesh(frame.mesh)
+    pts = pm.sample_points
+    add = lambda T: np.linalg.norm(pts @ (T[:3, :3] - frame.T_gt[:3, :3]).T + (T[:3, 3] - frame.T_gt[:3, 3]), axis=1).mean()  # noqa: E731
+    ok_on, ok_off = [], []
+    for seed in range(10):
+        T0 = perturb_pose(frame.T_gt, 35.0, 0.02, np.random.default_rng(seed))
+        a, b = off.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0), on.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0)
+        ok_off.append(add(a.pose) < 0.1 * pm.diameter)
+        ok_on.append(add(b.pose) < 0.1 * pm.diameter)
+        if seed == 3:
+            assert b.chosen == "hypothesis" and ok_on[-1] and not ok_off[-1]
+    assert all(on_ or not off_ for on_, off_ in zip(ok_on, ok_off)) and sum(ok_on) > sum(ok_off)

@@ -48,3 +48,40 @@ def validate(model, val_zoo, scfg: SampleConfig, n: int = 64, iters: int = 4, de
         "recall_init": float(np.mean(init < 0.1 * diam)), "recall": float(np.mean(ref < 0.1 * diam)),
         "improved": float(np.mean(ref < init)),
     }
+
+
+def main(argv=None) -> None:
+    """Validate checkpoints on the same held-out samples (more of them than training's periodic
+    validation uses, to tell close checkpoints apart):
+
+        python -m scflow2_training.evaluate CKPT [CKPT ...] [--n 512] [--iters 4]
+    """
+    import argparse
+    from dataclasses import replace
+    from pathlib import Path
+
+    from .model import ModelConfig, SCFlow2Lite
+    from .train import build_zoo
+
+    p = argparse.ArgumentParser(prog="python -m scflow2_training.evaluate", description=main.__doc__.split("\n")[0])
+    p.add_argument("checkpoints", nargs="+", type=Path)
+    p.add_argument("--n", type=int, default=512, help="validation samples")
+    p.add_argument("--iters", type=int, default=None, help="iterations (default: the model's test_iters)")
+    p.add_argument("--zoo", type=int, default=2000)
+    p.add_argument("--registry-cache", type=Path, default=Path("cache/meshes"))
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    _, val_zoo = build_zoo(args.zoo, 0, args.registry_cache)
+    for path in args.checkpoints:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+        cfg = ModelConfig.from_dict(ckpt["config"])
+        model = SCFlow2Lite(cfg)
+        model.load_state_dict(ckpt["model"])
+        scfg = replace(SampleConfig(), crop_size=cfg.crop_size, stride=cfg.stride)
+        v = validate(model, val_zoo, scfg, n=args.n, iters=args.iters or cfg.test_iters)
+        print(f"{path} (step {ckpt.get('step')}): median ADD {v['add_init_mm']:.2f} -> {v['add_mm']:.2f} mm, "
+              f"ADD<0.1d {100 * v['recall_init']:.1f} -> {100 * v['recall']:.1f} %, improved {100 * v['improved']:.1f} %")
+
+
+if __name__ == "__main__":
+    main()

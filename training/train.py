@@ -2,7 +2,8 @@
 
     python -m scflow2_training.train --run runs/default [--minutes 20] [--steps 30000]
 
-Checkpoints (`last.pt` every --ckpt-minutes and on exit, `best.pt` by validation median ADD)
+Checkpoints (`last.pt` every --ckpt-minutes and on exit, `best.pt` by validation median ADD,
+`weights_<step>.pt` (model only) at every validation)
 hold the model, optimiser, schedule step and the data position, so a resumed run continues
 the same sample stream. Metrics go to `metrics.jsonl`, curves to `curves.png`. CUDA is used
 when present; under torchrun each rank draws its own sample stream (DDP).
@@ -215,6 +216,8 @@ def main(argv=None) -> None:
                     f.write(json.dumps(history[-1]) + "\n")
                 tqdm.write(f"step {step}: val median ADD {v['add_init_mm']:.1f} -> {v['add_mm']:.1f} mm, "
                            f"ADD<0.1d {v['recall_init']:.2f} -> {v['recall']:.2f}")
+                torch.save({"model": model.state_dict(), "step": step, "config": cfg.to_dict(), "val": v},
+                           args.run / f"weights_{step:06d}.pt")  # every validated state stays selectable
                 if v["add_mm"] < best:
                     best = v["add_mm"]
                     save(args.run / "best.pt", model, opt, step, cfg, args, history, best)

@@ -7,6 +7,7 @@ coordinates; rgb (H, W, 3) uint8 RGB; depth (H, W) float32 metres, 0 = invalid.
 
 from .errors import InputError, ModelLoadError, Scflow2Error
 from .render import Appearance, Light, PreparedMesh
+from .refine.hypotheses import HypothesisConfig
 from .refine.polish import PolishConfig
 from .refine.refiner import PoseRefiner, RefinerConfig, RefineResult, Status
 from .refine.register import RegisterConfig
@@ -22,4 +23,4 @@ def default_model_dir():
 
 
 __all__ = ["InputError", "ModelLoadError", "Scflow2Error", "Appearance", "Light", "PreparedMesh", "PoseRefiner",
-           "PolishConfig", "RefinerConfig", "RegisterConfig", "RefineResult", "Status", "default_model_dir", "__version__"]
+           "HypothesisConfig", "PolishConfig", "RefinerConfig", "RegisterConfig", "RefineResult", "Status", "default_model_dir", "__version__"]

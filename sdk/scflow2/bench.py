@@ -68,7 +68,7 @@ def bench_refine(model_dir=None, repeats: int = 20, iterations: int = 8, setting
             res = json.loads(subprocess.run(cmd, capture_output=True, text=True, check=True).stdout.strip().splitlines()[-1])
             out["settings"][f"{name} ({res['threads']})"] = res["refine_ms"]
             if name == "default":
-                out.update(refine_many_8_ms=res["refine_many_8_ms"], refine_many_objects_per_s=res["refine_many_objects_per_s"])
+                out.update({k: res[k] for k in ("refine_many_8_ms", "refine_many_objects_per_s", "rescue")})
         return out
     import onnxruntime as ort
 
@@ -97,4 +97,26 @@ def bench_refine(model_dir=None, repeats: int = 20, iterations: int = 8, setting
         times.append(time.perf_counter() - t0)
     out["refine_many_8_ms"] = float(np.median(times) * 1000)
     out["refine_many_objects_per_s"] = float(8 / np.median(times))
+    if setting == "default":
+        out["rescue"] = _bench_rescue(ref, f, iterations, max(5, repeats // 2))
+    return out
+
+
+def _bench_rescue(ref, f, iterations: int, repeats: int) -> dict:
+    """Cost of the multi-start rescue where it runs: refine from 35 deg / 20 mm off (a start
+    whose first pick scores below HypothesisConfig.below), with and without the rescue."""
+    from dataclasses import replace
+
+    from . import PoseRefiner
+    from .geometry import perturb_pose
+    from .refine.hypotheses import HypothesisConfig
+
+    T0 = perturb_pose(f.T_gt, 35.0, 0.02, np.random.default_rng(3))
+    out = {"start": "demo frame, 35 deg / 20 mm from the ground truth (seed 3)"}
+    for key, hyp in (("with_rescue", ref.config.hypotheses), ("without_rescue", HypothesisConfig(enabled=False))):
+        r2 = PoseRefiner(ref.folder, ref.graphs, ref.manifest, replace(ref.config, hypotheses=hyp))  # same sessions
+        runs = [r2.refine(f.rgb, f.depth, f.K, f.mesh, T0, iterations=iterations) for _ in range(repeats)]
+        out[key] = {"total_ms": float(np.median([r.timings_ms["total"] for r in runs])), "chosen": runs[-1].chosen}
+        if "hypotheses_network_ms" in runs[-1].timings_ms:
+            out[key]["hypotheses_network_ms"] = float(np.median([r.timings_ms["hypotheses_network_ms"] for r in runs]))
     return out

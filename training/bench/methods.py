@@ -18,7 +18,7 @@ from typing import Callable, Sequence, Union
 import cv2
 import numpy as np
 
-from scflow2 import RefinerConfig, RegisterConfig
+from scflow2 import HypothesisConfig, RefinerConfig, RegisterConfig
 from scflow2.geometry.se3 import rotation_angle_deg, se3_act
 from scflow2.render import render
 
@@ -177,8 +177,8 @@ def chain(first: Method, second: Method) -> Method:
 
 def build_methods(names: Sequence[str], model_dir: str | Path | None = None, iterations: int | None = None,
                   icp_kwargs: dict | None = None) -> dict[str, Method]:
-    """Standard methods by name: initial, network, polish, polish+register, scflow2,
-    scflow2-2pass, icp, gicp, scflow2+icp. ICP rows are
+    """Standard methods by name: initial, network, polish, polish+register, scflow2-no-rescue,
+    scflow2, scflow2-2pass, icp, gicp, scflow2+icp. ICP rows are
     skipped with a warning when open3d cannot be imported."""
     unknown = [n for n in names if n not in DEFAULT_METHODS]
     if unknown:
@@ -204,6 +204,8 @@ def build_methods(names: Sequence[str], model_dir: str | Path | None = None, ite
             out[n] = Scflow2Method(model_dir, iterations=0, config=RefinerConfig(register=RegisterConfig(enabled=False)))
         elif n == "polish+register":  # the refiner's classical stages alone: polish, then the NN-ICP rescue
             out[n] = Scflow2Method(model_dir, iterations=0)
+        elif n == "scflow2-no-rescue":  # the default pipeline without the multi-start rescue (hypotheses.py)
+            out[n] = Scflow2Method(model_dir, iterations, config=RefinerConfig(hypotheses=HypothesisConfig(enabled=False)))
         elif n == "scflow2-2pass":  # two network passes (re-crop, re-render), then the depth stages
             out[n] = Scflow2Method(model_dir, iterations, config=RefinerConfig(passes=2))
         elif n in ("scflow2", "scflow2+icp"):

@@ -9,8 +9,9 @@ QUICK_LEVELS = (5, 30)
 QUICK_N = 4
 DEFAULT_N = 50
 # network: the network's pose as is; polish: depth polish + score selection from the initial
-# pose (no network); scflow2: the product default (network, polish, score selection)
-DEFAULT_METHODS = ("initial", "network", "polish", "polish+register", "scflow2", "scflow2-2pass", "icp", "gicp",
+# pose (no network); scflow2: the product default (network, polish, score selection, NN-ICP and
+# multi-start rescues); scflow2-no-rescue: the same without the multi-start rescue
+DEFAULT_METHODS = ("initial", "network", "polish", "polish+register", "scflow2-no-rescue", "scflow2", "scflow2-2pass", "icp", "gicp",
                    "scflow2+icp")
 QUICK_METHODS = ("initial", "scflow2")
 ICP_METHODS = ("icp", "gicp", "scflow2+icp")

@@ -294,7 +294,7 @@ def _run_meta(args: argparse.Namespace, command: str, n: int, levels: list, mesh
                         "visib_fract": f.visib_fract} for f in frames]}
 
 
-CHOSEN = ("initial", "network", "polished", "registered")  # RefineResult.chosen values
+CHOSEN = ("initial", "network", "polished", "registered", "hypothesis")  # RefineResult.chosen values
 
 
 def selection_rates(methods: dict[str, Method]) -> dict:

@@ -23,6 +23,7 @@ from ..render import Light, PreparedMesh, RenderResult, render, render_strided, 
 from ..validate import check_depth, check_in_front, check_K, check_pose, check_rgb
 from .crop import crop_box_from_pose, warp_depth, warp_rgb
 from .graphs import Graphs
+from .hypotheses import HypothesisConfig, rotated_starts
 from .induced_flow import pose_induced_flow, reference_projection
 from .inputs import crop_inputs, grid_depth_from_crop
 from .manifest import load_manifest
@@ -58,6 +59,7 @@ class RefinerConfig:
     passes: int = 1
     polish: PolishConfig = PolishConfig()  # depth polish after the network (polish.py)
     register: RegisterConfig = RegisterConfig()  # NN-ICP rescue of poorly scoring results (register.py)
+    hypotheses: HypothesisConfig = HypothesisConfig()  # multi-start rescue of poorly scoring results (hypotheses.py)
     select_by_score: bool = True  # return the best-scoring of initial / network / polished / registered
     # a candidate replaces the initial pose only if it scores this much higher. 0.03 measured
     # (noise-sweep frames, 40 per level, `benchmarks/refiner_variants.py`): degraded share L30
@@ -92,7 +94,7 @@ class RefineResult:
     """pose: (4, 4) float64 T_cam_obj, metres; poses: the pose after every iteration
     (poses[0] is the initial pose, then one per network iteration of every pass); score: the depth/edge
     agreement in [0, 1] of the returned pose (score.pose_score); chosen: which candidate was
-    returned ("initial", "network", "polished" or "registered"); confidence: the network's own confidence
+    returned ("initial", "network", "polished", "registered", or "hypothesis": the multi-start rescue's pose); confidence: the network's own confidence
     after its last iteration (mean Gauss-Newton weight over the valid grid cells, in (0, 1);
     None when the network did not run or the model has no confidence output); timings_ms:
     per stage."""
@@ -215,41 +217,31 @@ class PoseRefiner:
         t["mesh"] = time.perf_counter()
         preps = [self._prepare(rgb, depth, K, m, P) for m, P in zip(prepared_meshes, P0s)]
         t["crop_render"] = time.perf_counter()
-        run = [i for i, p in enumerate(preps) if p.status in (Status.OK, Status.NO_DEPTH)]
-        trajectories = {i: [P0s[i]] for i in range(len(preps))}
-        confidences: dict[int, list[float]] = {i: [] for i in range(len(preps))}
         stage = {"encoder": 0.0, "iterations": 0.0, "numpy": 0.0}
-        if run:
-            self._loop([preps[i] for i in run], n_iter, [trajectories[i] for i in run], stage,
-                       [confidences[i] for i in run])
-        for _ in range(self.config.passes - 1 if n_iter else 0):  # re-crop, re-render at the last pose
-            t1 = time.perf_counter()
-            again = [(i, self._prepare(rgb, depth, K, prepared_meshes[i], trajectories[i][-1])) for i in run
-                     if np.all(np.isfinite(trajectories[i][-1])) and trajectories[i][-1][2, 3] > 1e-3]
-            again = [(i, q) for i, q in again if q.status in (Status.OK, Status.NO_DEPTH)]
-            stage["crop_render_passes"] = stage.get("crop_render_passes", 0.0) + time.perf_counter() - t1
-            if again:
-                self._loop([q for _, q in again], n_iter, [trajectories[i] for i, _ in again], stage,
-                           [confidences[i] for i, _ in again])
-        t["loop"] = time.perf_counter()
+        trajectories, confidences = self._network(rgb, depth, K, prepared_meshes, preps, n_iter, self.config.passes, stage)
+        picks = []
+        for i, p in enumerate(preps):  # guard, then score / polish / register (section 2, step 7)
+            conf = confidences[i][-1] if confidences[i] else None
+            pose, status = self._guard(P0s[i], trajectories[i][-1], prepared_meshes[i].diameter, p.status, conf)
+            picks.append((status, *self._select(prepared_meshes[i], p, P0s[i], [("network", pose)], status)))
+        if n_iter:
+            self._hypotheses(rgb, depth, K, prepared_meshes, preps, P0s, picks, n_iter)
         results = []
         for i, p in enumerate(preps):
-            traj = trajectories[i]
-            conf = confidences[i][-1] if confidences[i] else None
-            pose, status = self._guard(P0s[i], traj[-1], prepared_meshes[i].diameter, p.status, conf)
-            pose, score, chosen, t_sel = self._select(prepared_meshes[i], p, P0s[i], pose, status)
+            status, pose, score, chosen, t_sel = picks[i]
             timings = {"mesh_prepare": (t["mesh"] - t["start"]) * 1e3, "crop_render": (t["crop_render"] - t["mesh"]) * 1e3,
                        **{k: v * 1e3 for k, v in stage.items()}, **t_sel}
             timings["total"] = (time.perf_counter() - t["start"]) * 1e3
             back = se3_inverse(to_centred[i])
             message = p.message or ("" if status is p.status else self._guard_reason)
-            results.append(RefineResult(pose @ back, P0s[i] @ back, [T @ back for T in traj], status, score, chosen,
-                                        timings, message, conf))
+            results.append(RefineResult(pose @ back, P0s[i] @ back, [T @ back for T in trajectories[i]], status, score,
+                                        chosen, timings, message, confidences[i][-1] if confidences[i] else None))
         return results
 
-    def _select(self, mesh: PreparedMesh, p: _Prepared, P0: np.ndarray, P_net: np.ndarray, status: Status):
-        """Section 2, step 7: score the initial and the network pose against the observed depth,
-        polish the better one; if the best score is still below config.register.rescue_below,
+    def _select(self, mesh: PreparedMesh, p: _Prepared, P0: np.ndarray, proposals: list[tuple[str, np.ndarray]],
+                status: Status):
+        """Section 2, step 7: score the initial pose and the proposals ((name, pose): the network's
+        pose, or the rescue's starts) against the observed depth in p's crop, polish the best; if the best score is still below config.register.rescue_below,
         register the best pose by nearest-neighbour ICP (register.py); return the best-scoring
         candidate (ties keep the earlier one, so the initial pose wins a tie; a candidate that
         beats the initial pose by less than config.select_margin does not replace it). Renders are
@@ -258,13 +250,15 @@ class PoseRefiner:
         -> (pose, score, chosen, timings_ms)."""
         t0 = time.perf_counter()
         s, shape = SCORE_STRIDE, p.depth_crop.shape if p.depth_crop is not None else None
+        P_net = proposals[-1][1]
         if status not in (Status.OK, Status.DIVERGED) or not self.config.select_by_score:
             scorable = status not in (Status.OUT_OF_IMAGE, Status.INVALID_POSE)
             score = pose_score(mesh, p.K_crop, P_net, p.depth_crop, stride=s).score if scorable else 0.0
             return P_net, score, "network" if status is Status.OK else "initial", {"select_ms": (time.perf_counter() - t0) * 1e3}
         names, cands, renders = ["initial"], [P0], [subsample(p.ren, s)]
         if status is not Status.DIVERGED:  # (the guard already reverted to P0)
-            names, cands, renders = names + ["network"], cands + [P_net], renders + [render_strided(mesh, p.K_crop, P_net, shape, s)]
+            for name, T in proposals:
+                names, cands, renders = names + [name], cands + [T], renders + [render_strided(mesh, p.K_crop, T, shape, s)]
         scores = [pose_score(mesh, p.K_crop, T, p.depth_crop, stride=s, ren=r).score for T, r in zip(cands, renders)]
 
         def add(name: str, T: np.ndarray, base: int) -> None:
@@ -312,6 +306,64 @@ class PoseRefiner:
             if confidence is not None and confidence < self.config.guard_min_confidence:
                 return P0.copy(), Status.DIVERGED
         return P.copy(), status
+
+    def _network(self, rgb, depth, K, meshes: list[PreparedMesh], preps: list[_Prepared], n_iter: int, passes: int,
+                 stage: dict) -> tuple[list[list[np.ndarray]], list[list[float]]]:
+        """The network's passes for each prepared object (pass k > 1 re-crops and re-renders at
+        the previous pass's pose) -> (trajectory, confidences) per object (the trajectory
+        starts with its P0; objects that cannot run keep only that)."""
+        trajectories = [[p.P0] for p in preps]
+        confidences: list[list[float]] = [[] for _ in preps]
+        run = [i for i, p in enumerate(preps) if p.status in (Status.OK, Status.NO_DEPTH)]
+        todo = [(i, preps[i]) for i in run]
+        for k in range(passes if n_iter else 0):
+            if k:  # re-crop, re-render at the last pose
+                t1 = time.perf_counter()
+                todo = [(i, self._prepare(rgb, depth, K, meshes[i], trajectories[i][-1])) for i in run
+                        if np.all(np.isfinite(trajectories[i][-1])) and trajectories[i][-1][2, 3] > 1e-3]
+                todo = [(i, q) for i, q in todo if q.status in (Status.OK, Status.NO_DEPTH)]
+                stage["crop_render_passes"] = stage.get("crop_render_passes", 0.0) + time.perf_counter() - t1
+            if todo:
+                self._loop([q for _, q in todo], n_iter, [trajectories[i] for i, _ in todo], stage,
+                           [confidences[i] for i, _ in todo])
+        return trajectories, confidences
+
+    def _hypotheses(self, rgb, depth, K, meshes: list[PreparedMesh], preps: list[_Prepared], P0s: list[np.ndarray],
+                    picks: list[tuple], n_iter: int) -> None:
+        """Multi-start rescue (hypotheses.py): for each object whose selected pose scores below
+        config.hypotheses.below, run the network from that pose rotated 2-6 ways (batched over all
+        such objects), guard each end pose, and select again among the selected pose and
+        those ends (in the object's first crop, margin against the initial pose as always).
+        Updates picks in place."""
+        cfg = self.config.hypotheses
+        rescue = [i for i, (status, _, score, _, _) in enumerate(picks)
+                  if cfg.enabled and self.config.select_by_score and status is Status.OK and score < cfg.below]
+        if not rescue:
+            return
+        t0 = time.perf_counter()
+        starts = [(i, H) for i in rescue for H in rotated_starts(picks[i][1], cfg.angle_deg, cfg.axes)]
+        h_preps = [self._prepare(rgb, depth, K, meshes[i], H) for i, H in starts]
+        ends, confs = self._network(rgb, depth, K, [meshes[i] for i, _ in starts], h_preps,
+                                    cfg.iterations if cfg.iterations is not None else n_iter, cfg.passes,
+                                    {"encoder": 0.0, "iterations": 0.0, "numpy": 0.0})
+        t1 = time.perf_counter()
+        for i in rescue:
+            status, pose, _, chosen, t_sel = picks[i]
+            props = [(chosen, pose)]
+            for (j, _), traj, conf in zip(starts, ends, confs):
+                if j == i and len(traj) > 1:
+                    end, st = self._guard(P0s[i], traj[-1], meshes[i].diameter, Status.OK, conf[-1] if conf else None)
+                    if st is Status.OK:
+                        props.append(("hypothesis", end))
+            new, new_score, new_chosen, t_h = self._select(meshes[i], preps[i], P0s[i], props, status)
+            # the rescue's pose (a hypothesis, perhaps polished) must score >= accept_min and beat
+            # the first pick by the margin the first pick had to beat the initial pose by
+            if new_chosen != "initial" and new_score >= max(cfg.accept_min, picks[i][2] + self.config.select_margin):
+                pose, score, chosen = new, new_score, "hypothesis" if not np.array_equal(new, pose) else chosen
+            else:
+                score = picks[i][2]
+            picks[i] = (status, pose, score, chosen, {**t_sel, "hypotheses_network_ms": (t1 - t0) * 1e3,
+                                                      **{f"hypotheses_{k}": v for k, v in t_h.items()}})
 
     def _loop(self, preps: list[_Prepared], n_iter: int, trajectories: list[list[np.ndarray]], stage: dict,
               confidences: list[list[float]]) -> None:

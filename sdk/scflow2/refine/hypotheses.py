@@ -1,0 +1,67 @@
+"""Multi-start rescue: when the selected pose still agrees poorly with the depth, restart the
+network from that pose rotated about the object's centre and keep whichever scores best.
+
+Why: on novel meshes with the paper's training jitter, the refined poses that miss ADD < 0.1 d
+are mostly a wrong rotation basin (20-40 deg off) whose depth score is far below the ground
+truth's (e.g. 0.1-0.65 vs 0.8-0.97), so the score can tell them apart, but one network run
+from there does not leave the basin. Starting it again from a few rotated poses does
+(`benchmarks/hypotheses.md`).
+
+Conventions: poses (4, 4) float64 T_cam_obj, metres, of the bounding-box-centred mesh (the
+refiner works on that), so the object's centre in the camera frame is T[:3, 3].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import InputError
+from ..geometry.se3 import so3_exp
+
+
+@dataclass(frozen=True)
+class HypothesisConfig:
+    """enabled: run the rescue; below: only for poses whose score (score.pose_score) is below
+    this; accept_min: a rescued pose is returned only if it scores at least this (and beats
+    the first pick by the refiner's margin rule): a rescue that still scores low has found
+    another wrong basin as often as the right one; angle_deg: the rotation of each start;
+    axes: the camera axes to rotate about ("x", "y": out of plane, "z": in plane), two starts
+    each; iterations: network iterations from each start (None: the refine call's); passes:
+    network passes from each start (each re-crops and re-renders, as RefinerConfig.passes)."""
+
+    enabled: bool = True
+    below: float = 0.7
+    accept_min: float = 0.7
+    angle_deg: float = 30.0
+    axes: str = "xyz"
+    iterations: int | None = None
+    passes: int = 1
+
+    def __post_init__(self):
+        if not 0.0 <= self.below <= 1.0:
+            raise InputError(f"HypothesisConfig.below must be a score in [0, 1], got {self.below}.")
+        if not 0.0 <= self.accept_min <= 1.0:
+            raise InputError(f"HypothesisConfig.accept_min must be a score in [0, 1], got {self.accept_min}.")
+        if not 0.0 < self.angle_deg <= 90.0:
+            raise InputError(f"HypothesisConfig.angle_deg must be in (0, 90] degrees, got {self.angle_deg}.")
+        if not self.axes or set(self.axes) - set("xyz") or len(set(self.axes)) != len(self.axes):
+            raise InputError(f"HypothesisConfig.axes must be distinct letters of 'xyz', got {self.axes!r}.")
+        if self.iterations is not None and not (isinstance(self.iterations, int) and 1 <= self.iterations <= 32):
+            raise InputError(f"HypothesisConfig.iterations must be None or an int in [1, 32], got {self.iterations!r}.")
+        if not (isinstance(self.passes, int) and 1 <= self.passes <= 4):
+            raise InputError(f"HypothesisConfig.passes must be an int in [1, 4], got {self.passes!r}.")
+
+
+def rotated_starts(T_cam_obj: np.ndarray, angle_deg: float, axes: str = "xyz") -> list[np.ndarray]:
+    """(4, 4) T_cam_obj -> 2 len(axes) poses: T rotated by -angle and +angle about each of the
+    camera's axes (letters of "xyz") through the object's origin (the translation is kept)."""
+    T = np.asarray(T_cam_obj, np.float64)
+    out = []
+    for axis in ("xyz".index(a) for a in axes):
+        for sign in (-1.0, 1.0):
+            H = T.copy()
+            H[:3, :3] = so3_exp(np.eye(3)[axis] * sign * np.deg2rad(angle_deg)) @ T[:3, :3]
+            out.append(H)
+    return out
