@@ -51,7 +51,7 @@ def test_one_uncroppable_object_does_not_stop_the_others(refiner, frame):
 @pytest.mark.parametrize("kw, match", [({"rho": 0.0}, "rho"), ({"iterations": -2}, "iterations"),
                                        ({"guard_max_shift_diameters": 0}, "guard"),
                                        ({"guard_min_confidence": 1.5}, "confidence"),
-                                       ({"select_margin": -0.1}, "select_margin"), ({"passes": 0}, "passes")])
+                                       ({"select_margin": -0.1}, "select_margin"), ({"min_score": 1.5}, "min_score"), ({"passes": 0}, "passes")])
 def test_config_is_validated(kw, match):
     with pytest.raises(InputError, match=match):
         RefinerConfig(**kw)
@@ -228,3 +228,16 @@ def test_hypotheses_rescue_a_wrong_basin(frame):
         if seed == 3:
             assert b.chosen == "hypothesis" and ok_on[-1] and not ok_off[-1]
     assert all(on_ or not off_ for on_, off_ in zip(ok_on, ok_off)) and sum(ok_on) > sum(ok_off)
+
+
+def test_min_score_keeps_the_input_when_the_depth_supports_no_candidate(frame):
+    """min_score = 1 (no candidate can reach it): the initial pose comes back exactly, chosen
+    "initial", with its own score; the default returns a refined pose from the same start."""
+    from scflow2.geometry import perturb_pose
+
+    T0 = perturb_pose(frame.T_init, 5.0, 0.005, np.random.default_rng(2))
+    d = scflow2.default_model_dir()
+    strict = PoseRefiner.from_onnx(d, config=RefinerConfig(min_score=1.0)).refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0)
+    default = PoseRefiner.from_onnx(d).refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0)
+    np.testing.assert_array_equal(strict.pose, T0)
+    assert strict.chosen == "initial" and 0 < strict.score < default.score and default.chosen != "initial"

@@ -65,6 +65,10 @@ class RefinerConfig:
     # (noise-sweep frames, 40 per level, `benchmarks/refiner_variants.py`): degraded share L30
     # 5.0 -> 2.5 %, L50 10.0 -> 7.5 %, AR unchanged at L10-L50 (-0.1), L5 99.5 -> 98.9
     select_margin: float = 0.03
+    # nor if it scores below this (the depth supports none of the candidates). 0.3 measured (noise-
+    # sweep frames, 40 per level, L3-L50): degraded L40 2 -> 1, L50 2 -> 1 of 40, successes unchanged
+    # (0.2-0.4 alike; 0.5 loses successes at L20-L50)
+    min_score: float = 0.3
     guard: bool = True  # keep the initial pose when the refined one is implausible
     guard_max_shift_diameters: float = 1.0  # moved further than this x the object diameter
     guard_max_rotation_deg: float = 90.0
@@ -85,6 +89,8 @@ class RefinerConfig:
             raise InputError("RefinerConfig guard thresholds must be positive.")
         if not 0.0 <= self.select_margin < 1.0:
             raise InputError(f"RefinerConfig.select_margin must be in [0, 1), got {self.select_margin}.")
+        if not 0.0 <= self.min_score <= 1.0:
+            raise InputError(f"RefinerConfig.min_score must be a score in [0, 1], got {self.min_score}.")
         if not 0.0 <= self.guard_min_confidence < 1.0:
             raise InputError(f"RefinerConfig.guard_min_confidence must be in [0, 1), got {self.guard_min_confidence}.")
 
@@ -92,9 +98,10 @@ class RefinerConfig:
 @dataclass(frozen=True)
 class RefineResult:
     """pose: (4, 4) float64 T_cam_obj, metres; poses: the pose after every iteration
-    (poses[0] is the initial pose, then one per network iteration of every pass); score: the depth/edge
-    agreement in [0, 1] of the returned pose (score.pose_score); chosen: which candidate was
-    returned ("initial", "network", "polished", "registered", or "hypothesis": the multi-start rescue's pose); confidence: the network's own confidence
+    (poses[0] is the initial pose, then one per network iteration of every pass); score: the
+    depth/edge agreement in [0, 1] of the returned pose (score.pose_score); chosen: which
+    candidate was returned ("initial", "network", "polished", "registered", or "hypothesis":
+    the multi-start rescue's pose, hypotheses.py); confidence: the network's own confidence
     after its last iteration (mean Gauss-Newton weight over the valid grid cells, in (0, 1);
     None when the network did not run or the model has no confidence output); timings_ms:
     per stage."""
@@ -240,11 +247,13 @@ class PoseRefiner:
 
     def _select(self, mesh: PreparedMesh, p: _Prepared, P0: np.ndarray, proposals: list[tuple[str, np.ndarray]],
                 status: Status):
-        """Section 2, step 7: score the initial pose and the proposals ((name, pose): the network's
-        pose, or the rescue's starts) against the observed depth in p's crop, polish the best; if the best score is still below config.register.rescue_below,
-        register the best pose by nearest-neighbour ICP (register.py); return the best-scoring
-        candidate (ties keep the earlier one, so the initial pose wins a tie; a candidate that
-        beats the initial pose by less than config.select_margin does not replace it). Renders are
+        """Section 2, step 7: score the initial pose and the proposals ((name, pose): the
+        network's pose, or the rescue's results) against the observed depth in p's crop, polish
+        the best; if the best score is still below config.register.rescue_below, register the
+        best pose by nearest-neighbour ICP (register.py); return the best-scoring candidate
+        (ties keep the earlier one, so the initial pose wins a tie; a candidate that beats the
+        initial pose by less than config.select_margin, or scores below config.min_score, does
+        not replace it). Renders are
         shared: the initial pose's score reads the crop render made before the loop, the
         polish and the registration start from the render their pose was scored with.
         -> (pose, score, chosen, timings_ms)."""
@@ -283,8 +292,8 @@ class PoseRefiner:
             if reg.status is PolishStatus.OK:
                 add("registered", reg.pose, j)
             j = int(np.argmax(scores))
-        if j and scores[j] < scores[0] + self.config.select_margin:
-            j = 0  # not clearly better than the input: keep it
+        if j and (scores[j] < scores[0] + self.config.select_margin or scores[j] < self.config.min_score):
+            j = 0  # not clearly better than the input, or no candidate the depth supports: keep it
         t3 = time.perf_counter()
         return cands[j].copy(), float(scores[j]), names[j], {
             "score_ms": (t1 - t0) * 1e3, "polish_ms": (t2 - t1) * 1e3, "register_ms": (t3 - t2) * 1e3}
@@ -358,10 +367,9 @@ class PoseRefiner:
             new, new_score, new_chosen, t_h = self._select(meshes[i], preps[i], P0s[i], props, status)
             # the rescue's pose (a hypothesis, perhaps polished) must score >= accept_min and beat
             # the first pick by the margin the first pick had to beat the initial pose by
-            if new_chosen != "initial" and new_score >= max(cfg.accept_min, picks[i][2] + self.config.select_margin):
+            score = picks[i][2]
+            if new_chosen != "initial" and new_score >= max(cfg.accept_min, score + self.config.select_margin):
                 pose, score, chosen = new, new_score, "hypothesis" if not np.array_equal(new, pose) else chosen
-            else:
-                score = picks[i][2]
             picks[i] = (status, pose, score, chosen, {**t_sel, "hypotheses_network_ms": (t1 - t0) * 1e3,
                                                       **{f"hypotheses_{k}": v for k, v in t_h.items()}})
 
