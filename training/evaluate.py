@@ -54,7 +54,10 @@ def main(argv=None) -> None:
     """Validate checkpoints on the same held-out samples (more of them than training's periodic
     validation uses, to tell close checkpoints apart):
 
-        python -m scflow2_training.evaluate CKPT [CKPT ...] [--n 512] [--iters 4]
+        python -m scflow2_training.evaluate CKPT [CKPT ...] [--n 512] [--iters 4] [--pose-update MODE]
+
+    --pose-update evaluates the weights with another pose-update mode (e.g. a
+    gn_plus_correction model as gauss_newton: the regressor's correction switched off).
     """
     import argparse
     from dataclasses import replace
@@ -67,6 +70,7 @@ def main(argv=None) -> None:
     p.add_argument("checkpoints", nargs="+", type=Path)
     p.add_argument("--n", type=int, default=512, help="validation samples")
     p.add_argument("--iters", type=int, default=None, help="iterations (default: the model's test_iters)")
+    p.add_argument("--pose-update", default=None, help="override the checkpoint's pose-update mode")
     p.add_argument("--zoo", type=int, default=2000)
     p.add_argument("--registry-cache", type=Path, default=Path("cache/meshes"))
     args = p.parse_args(argv)
@@ -74,12 +78,12 @@ def main(argv=None) -> None:
     _, val_zoo = build_zoo(args.zoo, 0, args.registry_cache)
     for path in args.checkpoints:
         ckpt = torch.load(path, map_location="cpu", weights_only=False)
-        cfg = ModelConfig.from_dict(ckpt["config"])
+        cfg = ModelConfig.from_dict({**ckpt["config"], **({"pose_update": args.pose_update} if args.pose_update else {})})
         model = SCFlow2Lite(cfg)
         model.load_state_dict(ckpt["model"])
         scfg = replace(SampleConfig(), crop_size=cfg.crop_size, stride=cfg.stride)
         v = validate(model, val_zoo, scfg, n=args.n, iters=args.iters or cfg.test_iters)
-        print(f"{path} (step {ckpt.get('step')}): median ADD {v['add_init_mm']:.2f} -> {v['add_mm']:.2f} mm, "
+        print(f"{path} (step {ckpt.get('step')}, {cfg.pose_update.value}): median ADD {v['add_init_mm']:.2f} -> {v['add_mm']:.2f} mm, "
               f"ADD<0.1d {100 * v['recall_init']:.1f} -> {100 * v['recall']:.1f} %, improved {100 * v['improved']:.1f} %")
 
 
