@@ -2,9 +2,9 @@
 network from that pose rotated about the object's centre and keep whichever scores best.
 
 Why: on novel meshes with the paper's training jitter, the refined poses that miss ADD < 0.1 d
-are mostly a wrong rotation basin (20-40 deg off) whose depth score is far below the ground
-truth's (e.g. 0.1-0.65 vs 0.8-0.97), so the score can tell them apart, but one network run
-from there does not leave the basin. Starting it again from a few rotated poses does
+are mostly a wrong rotation basin (10 of 12 were 19-43 deg off) whose depth score is below the
+ground truth's in every case (0.11-0.88 vs 0.72-0.97), so the score can tell them apart, but
+one network run from there does not leave the basin. Starting it again from a few rotated poses does
 (`benchmarks/hypotheses.md`).
 
 Conventions: poses (4, 4) float64 T_cam_obj, metres, of the bounding-box-centred mesh (the
