@@ -120,7 +120,7 @@ def test_icp_rows_skipped_with_a_warning_without_open3d(monkeypatch):
 
 
 def test_icp_improves_a_small_error(bumpy_source):
-    pytest.importorskip("open3d")
+    pytest.importorskip("open3d", exc_type=ImportError)  # a broken install (missing libusb) skips too
     # several frames: on a single cluttered frame point-to-plane ICP can end worse than it began
     frames = [bn.make_frame(np.random.default_rng(seed), [bumpy_source], seed) for seed in range(4)]
     T0s = bn.initial_poses(frames, 5, seed=1)
