@@ -36,6 +36,11 @@ MAX_ITERATIONS = 32
 SCORE_STRIDE = 2  # pose_score renders every 2nd crop pixel (the polish's default stride too)
 
 
+def _new_stage() -> dict[str, float]:
+    """Per-stage seconds of the network's loop (`PoseRefiner._loop` adds to them)."""
+    return {"encoder": 0.0, "iterations": 0.0, "numpy": 0.0}
+
+
 class Status(str, Enum):
     OK = "ok"  # refined
     OUT_OF_IMAGE = "out_of_image"  # the crop does not overlap the image: initial pose returned
@@ -224,7 +229,7 @@ class PoseRefiner:
         t["mesh"] = time.perf_counter()
         preps = [self._prepare(rgb, depth, K, m, P) for m, P in zip(prepared_meshes, P0s)]
         t["crop_render"] = time.perf_counter()
-        stage = {"encoder": 0.0, "iterations": 0.0, "numpy": 0.0}
+        stage = _new_stage()
         trajectories, confidences = self._network(rgb, depth, K, prepared_meshes, preps, n_iter, self.config.passes, stage)
         picks = []
         for i, p in enumerate(preps):  # guard, then score / polish / register (section 2, step 7)
@@ -259,8 +264,8 @@ class PoseRefiner:
         -> (pose, score, chosen, timings_ms)."""
         t0 = time.perf_counter()
         s, shape = SCORE_STRIDE, p.depth_crop.shape if p.depth_crop is not None else None
-        P_net = proposals[-1][1]
         if status not in (Status.OK, Status.DIVERGED) or not self.config.select_by_score:
+            P_net = proposals[-1][1]
             scorable = status not in (Status.OUT_OF_IMAGE, Status.INVALID_POSE)
             score = pose_score(mesh, p.K_crop, P_net, p.depth_crop, stride=s).score if scorable else 0.0
             return P_net, score, "network" if status is Status.OK else "initial", {"select_ms": (time.perf_counter() - t0) * 1e3}
@@ -353,18 +358,17 @@ class PoseRefiner:
         starts = [(i, H) for i in rescue for H in rotated_starts(picks[i][1], cfg.angle_deg, cfg.axes)]
         h_preps = [self._prepare(rgb, depth, K, meshes[i], H) for i, H in starts]
         ends, confs = self._network(rgb, depth, K, [meshes[i] for i, _ in starts], h_preps,
-                                    cfg.iterations if cfg.iterations is not None else n_iter, cfg.passes,
-                                    {"encoder": 0.0, "iterations": 0.0, "numpy": 0.0})
+                                    cfg.iterations if cfg.iterations is not None else n_iter, cfg.passes, _new_stage())
         t1 = time.perf_counter()
+        props: dict[int, list[tuple[str, np.ndarray]]] = {i: [(picks[i][3], picks[i][1])] for i in rescue}
+        for (i, _), traj, conf in zip(starts, ends, confs):  # guarded end poses of the starts that ran
+            if len(traj) > 1:
+                end, st = self._guard(P0s[i], traj[-1], meshes[i].diameter, Status.OK, conf[-1] if conf else None)
+                if st is Status.OK:
+                    props[i].append(("hypothesis", end))
         for i in rescue:
             status, pose, _, chosen, t_sel = picks[i]
-            props = [(chosen, pose)]
-            for (j, _), traj, conf in zip(starts, ends, confs):
-                if j == i and len(traj) > 1:
-                    end, st = self._guard(P0s[i], traj[-1], meshes[i].diameter, Status.OK, conf[-1] if conf else None)
-                    if st is Status.OK:
-                        props.append(("hypothesis", end))
-            new, new_score, new_chosen, t_h = self._select(meshes[i], preps[i], P0s[i], props, status)
+            new, new_score, new_chosen, t_h = self._select(meshes[i], preps[i], P0s[i], props[i], status)
             # the rescue's pose (a hypothesis, perhaps polished) must score >= accept_min and beat
             # the first pick by the margin the first pick had to beat the initial pose by
             score = picks[i][2]
