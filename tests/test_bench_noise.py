@@ -142,7 +142,13 @@ def test_bop_evaluation_on_the_real_frame(tmp_path):
         assert set(res[k]["per_object"]) == {"1", "5", "6", "8", "9", "10", "11", "12"}
     assert res["before"]["per_object"]["11"]["estimates"] == 2  # two rows, one target: top score matched
     md = (tmp_path / "bop_eval.md").read_text()
-    assert "| before |" in md and "| after |" in md and "eggbox" in md
+    assert "| before |" in md and "| after |" in md and "eggbox" in md and "depth floor" in md
+    # this frame's depth and GT disagree by a few mm: the depth floor is that, and the correctly
+    # detected objects the refiner moved end within 2 mm of it
+    for obj in ("5", "6", "8", "9", "12"):
+        top = res["after"]["per_object"][obj]["top"][0]
+        assert 1.0 < top["depth_floor_add_mm"] < 15.0
+        assert top["add_mm"] < top["depth_floor_add_mm"] + 2.0, (obj, top)
 
 
 @pytest.mark.skipif(not LMO_DIR.is_dir(), reason="shared LM-O frame not present")

@@ -65,6 +65,36 @@ def _bop_obj_ids(ds: BopDataset, estimates: Sequence[BopEstimate]) -> list[int]:
     images = {(e.scene_id, e.im_id) for e in estimates}
     return sorted({e.obj_id for e in estimates} | {g.obj_id for s, i in images for g in ds.gt(s, i)})
 
+def _targets(ds: BopDataset, scene: int, im: int) -> list:
+    """The GT instances of an image that count as targets (visib_fract >= MIN_VISIB_FRACT when known)."""
+    gts, info = ds.gt(scene, im), ds.gt_info(scene, im)
+    return [g for k, g in enumerate(gts) if info is None or info[k].get("visib_fract", 1.0) >= MIN_VISIB_FRACT]
+
+
+def depth_floor(ds: BopDataset, images: Sequence[tuple[int, int]], models: BopModels, model_dir=None) -> dict:
+    """How far the frame's own depth puts each target from its GT pose: the depth polish started
+    at the GT pose (the refiner with 0 network iterations, no NN-ICP rescue, no selection
+    margin: the better-scoring of the GT and its polish), and that pose's ADD against the GT.
+    Real datasets' GT and depth disagree by a few mm (calibration, depth registration); no
+    depth-based refiner can be scored closer than this. -> {(scene, im, obj): [ADD m per GT
+    target of that object, in evaluate_bop's order]}."""
+    from scflow2 import PoseRefiner, RefinerConfig, default_model_dir
+    from scflow2.refine.register import RegisterConfig
+
+    cfg = RefinerConfig(iterations=0, register=RegisterConfig(enabled=False), select_margin=0.0, min_score=0.0)
+    ref = PoseRefiner.from_onnx(model_dir if model_dir is not None else default_model_dir(), config=cfg)
+    out: dict[tuple, list[float]] = defaultdict(list)
+    for scene, im in sorted(set(images)):
+        rgb, depth, K = ds.rgb(scene, im), ds.depth(scene, im), ds.camera(scene, im)
+        for g in _targets(ds, scene, im):
+            if g.obj_id not in models.meshes:
+                continue
+            G = _rigid(g.T_cam_obj)
+            P = ref.refine(rgb, depth, K, models.meshes[g.obj_id], G).pose
+            out[(scene, im, g.obj_id)].append(add(models.points[g.obj_id], P, G))
+    return dict(out)
+
+
 def evaluate_bop(ds: BopDataset, estimates: Sequence[BopEstimate], models: BopModels | None = None) -> dict:
     """BOP19 evaluation of estimates on the images they cover: per image and object, the
     highest-scoring estimates (as many as GT targets) are matched greedily (metrics.match_greedy)
@@ -78,8 +108,7 @@ def evaluate_bop(ds: BopDataset, estimates: Sequence[BopEstimate], models: BopMo
     tally = _Tally()
     for scene, im in sorted({(e.scene_id, e.im_id) for e in estimates}):
         K, depth = ds.camera(scene, im), ds.depth(scene, im)
-        gts, info = ds.gt(scene, im), ds.gt_info(scene, im)
-        targets = [g for k, g in enumerate(gts) if info is None or info[k].get("visib_fract", 1.0) >= MIN_VISIB_FRACT]
+        targets = _targets(ds, scene, im)
         for obj in sorted({g.obj_id for g in targets}):
             G = [_rigid(g.T_cam_obj) for g in targets if g.obj_id == obj]
             E = by_img_obj.get((scene, im, obj), [])
@@ -147,7 +176,7 @@ def _top_record(scene: int, im: int, scores: np.ndarray, err: dict, err_vsd: np.
     """Errors (mm / px / deg) of the top-scoring estimate against its closest GT (by MSSD)."""
     i = int(np.argsort(-scores, kind="stable")[0])
     j = int(np.argmin(err["mssd_raw"][i]))
-    return {"scene_id": scene, "im_id": im, "score": float(scores[i]),
+    return {"scene_id": scene, "im_id": im, "gt_index": j, "score": float(scores[i]),
             "add_mm": 1e3 * err["add"][i, j], "adds_mm": 1e3 * err["adds"][i, j],
             "mssd_mm": 1e3 * err["mssd_raw"][i, j], "mspd_px": err["mspd"][i, j],
             "vsd_mean": float(err_vsd[i, j].mean()), "vsd_tau20": float(err_vsd[i, j][3]),
@@ -235,6 +264,10 @@ def bench_bop(dataset: str | Path, results_csv: str | Path, out: str | Path | No
     obj_ids = _bop_obj_ids(ds, before)
     models = bop_models(ds, obj_ids)
     res = {"before": evaluate_bop(ds, before, models), "after": evaluate_bop(ds, after, models)}
+    floor = depth_floor(ds, [(e.scene_id, e.im_id) for e in before], models, model)
+    for obj, po in res["after"]["per_object"].items():  # beside the refined pose: how close the depth allows
+        for top in po["top"]:
+            top["depth_floor_add_mm"] = 1e3 * floor[(top["scene_id"], top["im_id"], int(obj))][top["gt_index"]]
     lmo = "lmo" in dataset.name.lower() or "lm-o" in dataset.name.lower()
     res["meta"] = {"command": command, "dataset": str(dataset), "results": str(results_csv), "model": str(model),
                    "iterations": iterations if iterations is not None else "model default",

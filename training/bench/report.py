@@ -185,26 +185,30 @@ def bop_markdown(res: dict, lmo: bool = False) -> str:
     L += ["", "Per object (top-scoring estimate of the object in the image vs its closest GT; before -> after; "
           "AR over that object's targets):", "",
           "| obj | est. | ADD (mm) | ADD-S (mm) | MSSD (mm) | MSPD (px) | VSD (mean over tau) | rot (deg) | trans (mm) | "
-          "ADD(-S)<0.1d | AR |", "|---|" + "---|" * 10]
+          "ADD(-S)<0.1d | AR | depth floor ADD (mm) |", "|---|" + "---|" * 11]
     names = meta.get("names", {})
     for obj, ob in b["per_object"].items():
         oa = a["per_object"][obj]
         label = f"{obj} {names.get(obj, '')}".strip() + ("*" if lmo and int(obj) in LMO_SYMMETRIC else "")
         if not ob["top"]:
-            L.append(f"| {label} | 0 | - | - | - | - | - | - | - | - | {_pct(ob['ar'])} -> {_pct(oa['ar'])} |")
+            L.append(f"| {label} | 0 | - | - | - | - | - | - | - | - | {_pct(ob['ar'])} -> {_pct(oa['ar'])} | - |")
             continue
         tb, ta = ob["top"][0], oa["top"][0]
         f = lambda k, fmt: f"{format(tb[k], fmt)} -> {format(ta[k], fmt)}"  # noqa: E731
         ok = lambda t: "yes" if t["add_s_ok"] else "no"  # noqa: E731
         L.append(f"| {label} | {ob['estimates']} | {f('add_mm', '.1f')} | {f('adds_mm', '.1f')} | {f('mssd_mm', '.1f')} | "
                  f"{f('mspd_px', '.1f')} | {f('vsd_mean', '.3f')} | {f('rot_err_deg', '.2f')} | {f('trans_err_mm', '.1f')} | "
-                 f"{ok(tb)} -> {ok(ta)} | {_pct(ob['ar'])} -> {_pct(oa['ar'])} |")
+                 f"{ok(tb)} -> {ok(ta)} | {_pct(ob['ar'])} -> {_pct(oa['ar'])} | "
+                 f"{format(ta['depth_floor_add_mm'], '.1f') if 'depth_floor_add_mm' in ta else '-'} |")
     L += ["", "Matching: BOP19 rule (per image and object, the highest-scoring estimates, as many as GT targets, "
           "matched greedily at each threshold; `metrics.match_greedy`); targets = all GT instances of the covered "
           "images (visib_fract >= 0.1 when scene_gt_info.json exists). Refined estimates keep their input score. "
           "GT and estimated rotations are re-orthonormalised (SVD) before evaluation (text precision). "
           f"MSSD / MSPD / ADD on {N_MODEL_POINTS} points sampled uniformly on models/ (not models_eval); VSD renders "
-          "through integer pixel centres, delta 15 mm, test depth = the dataset depth."]
+          "through integer pixel centres, delta 15 mm, test depth = the dataset depth.",
+          "Depth floor: ADD of the depth's own preferred pose near the GT (the refiner's depth polish started at the "
+          "GT pose, 0 network iterations, kept if it scores higher; `bop_eval.depth_floor`): where GT and depth "
+          "disagree (calibration, depth registration) no depth-based refinement can come closer to the GT than this."]
     sym = meta.get("symmetric_in_models_info", [])
     L.append(f"Symmetries: taken from models_info.json only ({'objects ' + str(sym) if sym else 'none listed'}).")
     if lmo:
