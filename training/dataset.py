@@ -19,7 +19,7 @@ from scflow2.render import PreparedMesh
 from .appearance import random_appearance
 from .meshes import ZooEntry, build_mesh
 from .registry import check_allowed
-from .sample import SampleConfig, make_sample
+from .sample import SampleConfig, _no_lap, make_sample
 
 
 MESH_CACHE_SIZE = 512  # prepared meshes (with BVH) kept per worker process
@@ -64,14 +64,21 @@ class SyntheticPoseDataset(Dataset):
         return self._cache[e.name]
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        return {k: torch.from_numpy(np.asarray(v)) for k, v in self.sample_arrays(i).items()}
+
+    def sample_arrays(self, i: int, lap=_no_lap, parts: dict | None = None) -> dict[str, np.ndarray]:
+        """Sample i as numpy arrays (what __getitem__ converts). lap / parts: see
+        `sample.make_sample`; parts also receives the mesh, the config and the distractor count."""
         index = self.start + int(i)
         rng = np.random.default_rng([self.seed, index])
         cfg = self.cfg if self.curriculum is None else replace(self.cfg, noise_scale=self.curriculum.scale(index))
         mesh, pts = self._mesh(int(rng.integers(len(self.entries))))
         other, _ = self._mesh(int(rng.integers(len(self.entries))))
         distractors = [(other, random_appearance(rng, len(other.vertices)))] if other is not mesh else []
-        sample = make_sample(rng, mesh, pts, cfg, distractors)
-        return {k: torch.from_numpy(np.asarray(v)) for k, v in sample.items()}
+        lap("mesh+distractor")
+        if parts is not None:
+            parts.update(mesh=mesh, cfg=cfg, n_distractors=len(distractors))
+        return make_sample(rng, mesh, pts, cfg, distractors, lap=lap, parts=parts)
 
 
 def _sample_has_seed() -> bool:

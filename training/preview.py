@@ -21,8 +21,8 @@ zoo (train split), columns:
     label           mesh, occlusion, initial errors (T0 vs T_gt), noise scale, counts
 
 Throughput is printed to stdout: single process (samples/s with the time split over the
-stages of `sample.make_sample`, which the preview re-runs step by step with the same random
-stream, checked equal to the dataset's output), and, with --throughput-workers N, through a
+stages of `sample.make_sample`, timed through its lap hook; the staged sample is checked equal
+to the dataset's output), and, with --throughput-workers N, through a
 torch DataLoader with N worker processes, batch 8, over ~200 samples after warm-up.
 """
 
@@ -31,7 +31,6 @@ from __future__ import annotations
 import argparse
 import time
 from collections import defaultdict
-from dataclasses import replace
 from pathlib import Path
 from typing import Sequence
 
@@ -39,17 +38,11 @@ import cv2
 import numpy as np
 import torch
 
-from scflow2.geometry.camera import scale_intrinsics
-from scflow2.geometry.se3 import rotation_angle_deg, se3_act
-from scflow2.refine.induced_flow import pose_induced_flow
-from scflow2.refine.inputs import DILATE_FRAC, crop_inputs, grid_depth_from_crop
-from scflow2.render import Light, render, render_scene
+from scflow2.geometry.se3 import rotation_angle_deg
+from scflow2.refine.inputs import DILATE_FRAC
 
-from .appearance import random_appearance
 from .dataset import Curriculum, SyntheticPoseDataset
 from .meshes import procedural_zoo, split_zoo
-from .sample import FLOW_VISIBLE_TOL_M, initial_pose_and_crop, random_camera_and_pose
-from .scene import render_observation, visible_at
 
 STAGES = ("mesh+distractor", "camera+jitter+box", "appearance", "render_observation", "reference render",
           "grid render", "crop_inputs", "flow+validity", "to torch")
@@ -61,8 +54,8 @@ COLUMNS = ("real (masked)", "real (raw)", "ref @ T0", "masks T0/GT", "grid valid
 
 
 def staged_sample(ds: SyntheticPoseDataset, i: int) -> tuple[dict[str, np.ndarray], dict, dict[str, float]]:
-    """ds[i] re-done step by step (the body of `dataset.__getitem__` and `sample.make_sample`,
-    same random stream) -> (sample dict of numpy arrays, extras, seconds per stage).
+    """ds[i] with each stage timed (`SyntheticPoseDataset.sample_arrays` with a lap hook and its
+    intermediates) -> (sample dict of numpy arrays, extras, seconds per stage).
 
     extras: mesh name, noise_scale, the unmasked real crop, the GT visible mask, the clean
     depth, K_crop, rho. The caller may compare the sample with ds[i] (see `check_staged`)."""
@@ -75,59 +68,15 @@ def staged_sample(ds: SyntheticPoseDataset, i: int) -> tuple[dict[str, np.ndarra
         tm[name] = tm.get(name, 0.0) + now - t
         t = now
 
-    index = ds.start + int(i)
-    rng = np.random.default_rng([ds.seed, index])
-    cfg = ds.cfg if ds.curriculum is None else replace(ds.cfg, noise_scale=ds.curriculum.scale(index))
-    k_mesh = int(rng.integers(len(ds.entries)))
-    mesh, pts = ds._mesh(k_mesh)
-    other, _ = ds._mesh(int(rng.integers(len(ds.entries))))
-    distractors = [(other, random_appearance(rng, len(other.vertices)))] if other is not mesh else []
-    lap("mesh+distractor")
-    # ---- make_sample, step by step
-    S, g = cfg.crop_size, cfg.crop_size // cfg.stride
-    K, T_gt = random_camera_and_pose(rng, cfg)
-    T0, box, rho = initial_pose_and_crop(rng, mesh, K, T_gt, cfg)
-    K_crop = box.K_crop(K)
-    K_grid = scale_intrinsics(K_crop, cfg.stride)
-    lap("camera+jitter+box")
-    app = random_appearance(rng, len(mesh.vertices), own=mesh.appearance)
-    lap("appearance")
-    obs = render_observation(rng, mesh, app, T_gt, K_crop, S, cfg.scene, distractors)
-    lap("render_observation")
-    ref = render_scene([(mesh, T0, app)], K_crop, (S, S), light=Light(), background=0.5)
-    lap("reference render")
-    grid = render(mesh, K_grid, T0, (g, g))
-    lap("grid render")
-    radius = mesh.diameter / 2
-    inp = crop_inputs(obs.rgb, obs.depth, ref.rgb, ref.depth, ref.mask, K_crop, T0[:3, 3], radius)
-    lap("crop_inputs")
-    flow = pose_induced_flow(grid.xyz_obj, grid.mask, K_grid, T0, T_gt)
-    pts_gt = se3_act(T_gt, grid.xyz_obj.reshape(-1, 3))
-    seen = visible_at(pts_gt, K_crop, obs.visible).reshape(g, g)
-    clean = np.where(obs.visible, obs.clean_depth, 0.0)
-    uv = pts_gt @ K_crop.T
-    ij = np.clip(np.round(uv[:, :2] / np.maximum(uv[:, 2:3], 1e-9)).astype(int), 0, S - 1)
-    z_ok = (np.abs(clean[ij[:, 1], ij[:, 0]] - pts_gt[:, 2]) < FLOW_VISIBLE_TOL_M).reshape(g, g)
-    sample = {
-        "real_rgb": inp.real_rgb, "real_xyz": inp.real_xyz,
-        "ren_rgb": inp.ren_rgb, "ren_xyz": inp.ren_xyz, "ren_mask": inp.ren_mask,
-        "grid_xyz_obj": grid.xyz_obj.astype(np.float32), "grid_mask": grid.mask.astype(np.float32),
-        "grid_ren_depth": grid.depth.astype(np.float32),
-        "grid_real_depth": grid_depth_from_crop(inp.real_depth_masked, cfg.stride),
-        "K_grid": K_grid.astype(np.float32),
-        "T0": T0.astype(np.float32), "T_gt": T_gt.astype(np.float32),
-        "gt_flow": flow.transpose(2, 0, 1).astype(np.float32),
-        "gt_flow_valid": (grid.mask & seen & z_ok).astype(np.float32),
-        "model_points": pts.astype(np.float32), "diameter": np.float32(mesh.diameter),
-        "occlusion": np.float32(obs.occlusion),
-    }
-    lap("flow+validity")
+    parts: dict = {}
+    sample = ds.sample_arrays(i, lap=lap, parts=parts)
     {k: torch.from_numpy(np.asarray(v)) for k, v in sample.items()}  # the dataset's last step, timed
     lap("to torch")
+    obs = parts["obs"]
     extras = {
-        "mesh": mesh.name, "noise_scale": cfg.noise_scale, "rgb_raw": obs.rgb, "visible": obs.visible,
-        "clean_depth": obs.clean_depth, "ren_depth": ref.depth, "K_crop": K_crop, "rho": rho,
-        "n_distractors": len(distractors), "sensor_depth": obs.depth,
+        "mesh": parts["mesh"].name, "noise_scale": parts["cfg"].noise_scale, "rgb_raw": obs.rgb, "visible": obs.visible,
+        "clean_depth": obs.clean_depth, "ren_depth": parts["ref"].depth, "K_crop": parts["K_crop"], "rho": parts["rho"],
+        "n_distractors": parts["n_distractors"], "sensor_depth": obs.depth,
     }
     return sample, extras, tm
 

@@ -84,27 +84,43 @@ def initial_pose_and_crop(rng: np.random.Generator, mesh: PreparedMesh, K: np.nd
     return T0, box, rho
 
 
+def _no_lap(_stage: str) -> None:
+    pass
+
+
 def make_sample(
     rng: np.random.Generator,
     mesh: PreparedMesh,
     model_points: np.ndarray,
     cfg: SampleConfig,
     distractors: list[tuple[PreparedMesh, Appearance]] = (),
+    lap=_no_lap,
+    parts: dict | None = None,
 ) -> dict[str, np.ndarray]:
     """Build one sample for `mesh` (its own appearance randomised). model_points: (N, 3)
-    surface samples, object frame, metres. Returns a dict of numpy arrays (see keys)."""
+    surface samples, object frame, metres. Returns a dict of numpy arrays (see keys).
+    lap(stage): called after each stage (the preview's timings); parts: a dict that receives
+    the intermediates (observation, reference render, K_crop, rho) for inspection."""
     S, g = cfg.crop_size, cfg.crop_size // cfg.stride
     K, T_gt = random_camera_and_pose(rng, cfg)
     T0, box, rho = initial_pose_and_crop(rng, mesh, K, T_gt, cfg)
     K_crop = box.K_crop(K)
     K_grid = scale_intrinsics(K_crop, cfg.stride)
+    lap("camera+jitter+box")
     app = random_appearance(rng, len(mesh.vertices), own=mesh.appearance)
+    lap("appearance")
     obs = render_observation(rng, mesh, app, T_gt, K_crop, S, cfg.scene, distractors)
+    lap("render_observation")
     # reference at the initial pose, neutral light, grey background, the sample's colours
     ref = render_scene([(mesh, T0, app)], K_crop, (S, S), light=Light(), background=0.5)
+    lap("reference render")
     grid = render(mesh, K_grid, T0, (g, g))
+    lap("grid render")
     radius = mesh.diameter / 2
     inp = crop_inputs(obs.rgb, obs.depth, ref.rgb, ref.depth, ref.mask, K_crop, T0[:3, 3], radius)
+    lap("crop_inputs")
+    if parts is not None:
+        parts.update(obs=obs, ref=ref, K_crop=K_crop, rho=rho)
     flow = pose_induced_flow(grid.xyz_obj, grid.mask, K_grid, T0, T_gt)
     # flow target valid where the grid point at the GT pose lands on the visible object
     pts_gt = se3_act(T_gt, grid.xyz_obj.reshape(-1, 3))
@@ -113,6 +129,7 @@ def make_sample(
     uv = pts_gt @ K_crop.T
     ij = np.clip(np.round(uv[:, :2] / np.maximum(uv[:, 2:3], 1e-9)).astype(int), 0, S - 1)
     z_ok = (np.abs(clean[ij[:, 1], ij[:, 0]] - pts_gt[:, 2]) < FLOW_VISIBLE_TOL_M).reshape(g, g)
+    lap("flow+validity")
     return {
         "real_rgb": inp.real_rgb, "real_xyz": inp.real_xyz,
         "ren_rgb": inp.ren_rgb, "ren_xyz": inp.ren_xyz, "ren_mask": inp.ren_mask,
