@@ -1,12 +1,17 @@
 """How well the network's confidence (mean Gauss-Newton weight, last iteration) flags refinements
 that made the pose worse, on the noise sweep's frames (network only: no selection, no guard).
 Prints the AUC and, per candidate threshold, how often a guard would fire and what it would catch;
-used to set RefinerConfig.guard_min_confidence for a model.
+used to set a model's divergence-guard threshold. --write T stores T (with the study's figures at
+T) in the model's manifest.json as calibration.guard_min_confidence, which PoseRefiner uses when
+RefinerConfig.guard_min_confidence is None (the default).
 
-    python benchmarks/confidence_study.py MODEL_DIR [N]
+    python benchmarks/confidence_study.py MODEL_DIR [N] [--write T]
 """
 
+import argparse
+import json
 import sys
+from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
@@ -27,9 +32,9 @@ def auc(score: np.ndarray, pos: np.ndarray) -> float:
     return float(np.mean([(s > sn).mean() + 0.5 * (s == sn).mean() for s in sp]))
 
 
-def main(model: str, n: int = 40) -> None:
+def main(model: str, n: int = 40, write: float | None = None) -> None:
     frames = make_frames(zoo_sources(registry_cache=Path("cache/meshes")), n, seed=0, progress=False)
-    net = PoseRefiner.from_onnx(model, config=RefinerConfig(select_by_score=False, guard=False))
+    net = PoseRefiner.from_onnx(model, config=RefinerConfig(select_by_score=False, guard=False, guard_min_confidence=0.0))
     conf, worse, good, level = [], [], [], []
     for L in LEVELS:
         for f, T0 in zip(frames, initial_poses(frames, L, 0)):
@@ -50,7 +55,24 @@ def main(model: str, n: int = 40) -> None:
     for L in LEVELS:
         m = lv == L
         print(f"L{L}: made worse {w[m].sum()}/{m.sum()}, median confidence {np.median(c[m]):.3f}")
+    if write is not None:
+        fire = c < write
+        path = Path(model) / "manifest.json"
+        man = json.loads(path.read_text())
+        man["calibration"] = {**man.get("calibration", {}), "guard_min_confidence": float(write), "guard_study": {
+            "command": "python benchmarks/confidence_study.py " + " ".join(sys.argv[1:]),
+            "date": datetime.now(timezone.utc).isoformat(timespec="seconds"), "cases": int(len(c)),
+            "auc_made_worse": round(auc(-c, w), 3), "fires": round(float(fire.mean()), 3),
+            "fired_made_worse": int((w & fire).sum()), "fired": int(fire.sum()),
+            "fired_refined_to_add_01d": int((g & fire).sum())}}
+        path.write_text(json.dumps(man, indent=1))
+        print(f"wrote calibration.guard_min_confidence = {write} to {path}")
 
 
 if __name__ == "__main__":
-    main(sys.argv[1], *(int(a) for a in sys.argv[2:3]))
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("model")
+    ap.add_argument("n", nargs="?", type=int, default=40, help="frames per level")
+    ap.add_argument("--write", type=float, default=None, help="store this threshold in the model's manifest")
+    a = ap.parse_args()
+    main(a.model, a.n, a.write)

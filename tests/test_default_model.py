@@ -34,6 +34,9 @@ def test_bundled_model_comes_from_the_checkpoint(trained):
     _, ckpt = trained
     manifest = json.loads((scflow2.default_model_dir() / "manifest.json").read_text())
     assert manifest["provenance"]["step"] == ckpt["step"]
+    # the divergence guard's threshold was calibrated for this model (benchmarks/confidence_study.py)
+    th = manifest["calibration"]["guard_min_confidence"]
+    assert 0.0 < th < 0.1 and scflow2.PoseRefiner.from_onnx(scflow2.default_model_dir()).min_confidence == th
 
 
 def test_bundled_graphs_match_torch(trained):

@@ -182,6 +182,33 @@ def test_confidence_guard(exported, frame):
     assert off.refine(rgb, depth, K, pm, T0).status is Status.OK
 
 
+def test_guard_threshold_comes_from_the_manifest_unless_configured(exported, frame, tmp_path):
+    """calibration.guard_min_confidence in manifest.json is the model's threshold (none: no
+    confidence check); RefinerConfig.guard_min_confidence overrides it; a bad value fails at load."""
+    from scflow2 import RefinerConfig, Status
+
+    _, folder = exported
+    assert PoseRefiner.from_onnx(folder).min_confidence == 0.0  # exported without a calibration
+    rgb, depth, K, pm, T = frame
+    T0 = perturb_pose(T, 5.0, 0.005, np.random.default_rng(3))
+    conf = PoseRefiner.from_onnx(folder).refine(rgb, depth, K, pm, T0).confidence
+    dst = tmp_path / "calibrated"
+    shutil.copytree(folder, dst)
+    man = json.loads((dst / "manifest.json").read_text())
+    man["calibration"] = {"guard_min_confidence": min(conf + 0.01, 0.999)}
+    (dst / "manifest.json").write_text(json.dumps(man))
+    ref = PoseRefiner.from_onnx(dst, config=RefinerConfig(select_by_score=False))
+    assert ref.min_confidence == pytest.approx(min(conf + 0.01, 0.999))
+    assert ref.refine(rgb, depth, K, pm, T0).status is Status.DIVERGED
+    over = PoseRefiner.from_onnx(dst, config=RefinerConfig(select_by_score=False, guard_min_confidence=0.0))
+    assert over.min_confidence == 0.0 and over.refine(rgb, depth, K, pm, T0).status is Status.OK
+    for bad in (1.5, -0.1, "high"):
+        man["calibration"] = {"guard_min_confidence": bad}
+        (dst / "manifest.json").write_text(json.dumps(man))
+        with pytest.raises(ModelLoadError, match="guard_min_confidence"):
+            PoseRefiner.from_onnx(dst)
+
+
 def test_model_without_confidence_output_still_loads(exported, frame, tmp_path):
     """A model folder exported before the confidence output: refine works, confidence None."""
     import hashlib

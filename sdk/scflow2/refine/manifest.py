@@ -40,6 +40,12 @@ class Manifest(BaseModel):
     model_config_: dict | None = None
     graphs: dict[str, GraphSpec]
     provenance: dict = {}
+    calibration: dict = {}  # per-model runtime thresholds, e.g. {"guard_min_confidence": 0.015, "how": ...}
+
+    @property
+    def guard_min_confidence(self) -> float:
+        """The divergence guard's calibrated confidence threshold (0: none calibrated, no check)."""
+        return float(self.calibration.get("guard_min_confidence", 0.0))
 
     @property
     def hidden_dim(self) -> int:
@@ -80,6 +86,10 @@ def load_manifest(folder: Path) -> Manifest:
         if key in norm and abs(float(norm[key]) - ours) > 1e-9:
             raise ModelLoadError(f"{path}: normalisation {key} = {norm[key]} but this SDK uses {ours}; "
                                  "use the scflow2 version the model was exported with.")
+    th = m.calibration.get("guard_min_confidence", 0.0)
+    if not isinstance(th, (int, float)) or not 0.0 <= th < 1.0:
+        raise ModelLoadError(f"{path}: calibration.guard_min_confidence must be a number in [0, 1), got {th!r}; "
+                             "recalibrate (python benchmarks/confidence_study.py MODEL N --write T).")
     if m.crop_size % m.stride or m.crop_size // m.stride != m.grid:
         raise ModelLoadError(f"{path}: crop_size {m.crop_size}, stride {m.stride} and grid {m.grid} disagree.")
     return m

@@ -77,11 +77,13 @@ class RefinerConfig:
     guard: bool = True  # keep the initial pose when the refined one is implausible
     guard_max_shift_diameters: float = 1.0  # moved further than this x the object diameter
     guard_max_rotation_deg: float = 90.0
-    # network confidence (mean GN weight, last iteration) below this: diverged. Calibrated per model
-    # with `python benchmarks/confidence_study.py` (240 noise-sweep cases, L5-L50, network only);
-    # for the bundled step-15500 model: AUC 0.86 for "made the pose worse"; 0.015 fires on 7.9 %,
-    # of which 10 of 19 made the pose worse and none refined to ADD < 0.1 d.
-    guard_min_confidence: float = 0.015
+    # network confidence (mean GN weight, last iteration) below this: diverged. None = the model's
+    # own calibrated value (manifest "calibration": {"guard_min_confidence": ...}, written by
+    # `python benchmarks/confidence_study.py MODEL N --write T` from 240 noise-sweep cases, L5-L50,
+    # network only); no confidence check for a model without one. For the bundled model: 0.015
+    # (AUC 0.86 for "made the pose worse"; fires on 7.9 %, of which 10 of 19 made the pose worse and
+    # none refined to ADD < 0.1 d).
+    guard_min_confidence: float | None = None
 
     def __post_init__(self):
         if not (0.5 <= self.rho <= 4.0):
@@ -96,7 +98,7 @@ class RefinerConfig:
             raise InputError(f"RefinerConfig.select_margin must be in [0, 1), got {self.select_margin}.")
         if not 0.0 <= self.min_score <= 1.0:
             raise InputError(f"RefinerConfig.min_score must be a score in [0, 1], got {self.min_score}.")
-        if not 0.0 <= self.guard_min_confidence < 1.0:
+        if self.guard_min_confidence is not None and not 0.0 <= self.guard_min_confidence < 1.0:
             raise InputError(f"RefinerConfig.guard_min_confidence must be in [0, 1), got {self.guard_min_confidence}.")
 
 
@@ -149,6 +151,8 @@ class PoseRefiner:
             raise ModelLoadError(f"manifest pose_update {manifest.pose_update!r} is not one of {POSE_UPDATE_MODES}.")
         self._meshes: dict[int, tuple[weakref.ref | None, PreparedMesh]] = {}
         self._lock = threading.Lock()
+        self.min_confidence = (config.guard_min_confidence if config.guard_min_confidence is not None
+                               else manifest.guard_min_confidence)  # the guard's threshold in use
 
     @classmethod
     def from_onnx(cls, folder, providers=None, threads: int | None = None, config: RefinerConfig = RefinerConfig()):
@@ -309,7 +313,8 @@ class PoseRefiner:
                confidence: float | None = None) -> tuple[np.ndarray, Status]:
         """Divergence guard: a non-finite pose is never returned; with config.guard, neither is
         one that moved further than the object's size, rotated implausibly far, or that the
-        network itself was not confident of (confidence < config.guard_min_confidence)."""
+        network itself was not confident of (confidence < self.min_confidence: the config's value or
+        the model's calibrated one)."""
         if not np.all(np.isfinite(P)):
             return P0.copy(), Status.DIVERGED
         if self.config.guard and status in (Status.OK, Status.NO_DEPTH):
@@ -317,7 +322,7 @@ class PoseRefiner:
             angle = rotation_angle_deg(P[:3, :3] @ P0[:3, :3].T)
             if shift > self.config.guard_max_shift_diameters * diameter or angle > self.config.guard_max_rotation_deg:
                 return P0.copy(), Status.DIVERGED
-            if confidence is not None and confidence < self.config.guard_min_confidence:
+            if confidence is not None and confidence < self.min_confidence:
                 return P0.copy(), Status.DIVERGED
         return P.copy(), status
 
