@@ -2,7 +2,7 @@
 `scflow2 bench noise-sweep` with the same seed): BOP AR x 100, median time, degraded / improved
 rates per level, and how often the divergence guard fired.
 
-    python benchmarks/refiner_variants.py MODEL_DIR LEVELS N VARIANTS_JSON
+    python benchmarks/refiner_variants.py MODEL_DIR LEVELS N VARIANTS_JSON [SEED]
     python benchmarks/refiner_variants.py sdk/scflow2/models/default 10,30,40,50 40 \
         '{"noreg": {"register": {"enabled": false}}, "default": {}}'
     python benchmarks/refiner_variants.py sdk/scflow2/models/default paper 64 '{...}'
@@ -26,14 +26,14 @@ from scflow2_training.bench.sweep import run_paper_jitter, run_sweep
 NESTED = {"register": RegisterConfig, "polish": PolishConfig, "hypotheses": HypothesisConfig}
 
 
-def main(model: str, levels: str, n: str, variants: str) -> None:
-    frames = make_frames(zoo_sources(registry_cache=Path("cache/meshes")), int(n), seed=0, progress=False)
+def main(model: str, levels: str, n: str, variants: str, seed: str = "0") -> None:
+    frames = make_frames(zoo_sources(registry_cache=Path("cache/meshes")), int(n), seed=int(seed), progress=False)
     methods = {"initial": initial_method}
     for name, kw in json.loads(variants).items():
         kw = {k: NESTED[k](**v) if k in NESTED else v for k, v in kw.items()}
         methods[name] = Scflow2Method(model, config=RefinerConfig(**kw))
     if levels == "paper":
-        res = run_paper_jitter(frames, methods, progress=False)
+        res = run_paper_jitter(frames, methods, seed=int(seed), progress=False)
         for name, a in res["aggregates"].items():
             recs = [r for r in res["instances"] if r["method"] == name]
             recall = sum(r["add_m"] < 0.1 * r["diameter"] for r in recs) / len(recs)
@@ -41,7 +41,7 @@ def main(model: str, levels: str, n: str, variants: str) -> None:
                   f" t median {a['median_time_ms']:.0f} ms mean {1e3 * sum(r['time_s'] for r in recs) / len(recs):.0f} ms"
                   f" deg {a.get('degraded', 0) * 100:4.1f}")
         return
-    res = run_sweep(frames, methods, [float(x) for x in levels.split(",")], progress=False)
+    res = run_sweep(frames, methods, [float(x) for x in levels.split(",")], seed=int(seed), progress=False)
     for name in methods:
         print(name.ljust(14), " ".join(
             f"L{int(float(L))}: AR {a['ar'] * 100:5.1f} t {a['median_time_ms']:.0f} ms deg {a.get('degraded', 0) * 100:4.1f}"
@@ -52,4 +52,4 @@ def main(model: str, levels: str, n: str, variants: str) -> None:
 
 
 if __name__ == "__main__":
-    main(*sys.argv[1:5])
+    main(*sys.argv[1:6])

@@ -51,6 +51,7 @@ def test_one_uncroppable_object_does_not_stop_the_others(refiner, frame):
 @pytest.mark.parametrize("kw, match", [({"rho": 0.0}, "rho"), ({"iterations": -2}, "iterations"),
                                        ({"guard_max_shift_diameters": 0}, "guard"),
                                        ({"guard_min_confidence": 1.5}, "confidence"),
+                                       ({"guard_override_score": 0.0}, "guard_override_score"),
                                        ({"select_margin": -0.1}, "select_margin"), ({"min_score": 1.5}, "min_score"), ({"passes": 0}, "passes")])
 def test_config_is_validated(kw, match):
     with pytest.raises(InputError, match=match):
@@ -241,3 +242,25 @@ def test_min_score_keeps_the_input_when_the_depth_supports_no_candidate(frame):
     default = PoseRefiner.from_onnx(d).refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0)
     np.testing.assert_array_equal(strict.pose, T0)
     assert strict.chosen == "initial" and 0 < strict.score < default.score and default.chosen != "initial"
+
+
+def test_guard_override_keeps_a_guarded_pose_the_depth_supports(frame):
+    """A guard forced to fire (confidence threshold 0.999) on a pose the network refines well: with
+    guard_override_score the depth's support (score >= it) keeps the network's result as a
+    candidate (status OK, refined); without it, or with a bar no pose reaches, the result is
+    DIVERGED and comes from the initial pose (itself or its depth polish)."""
+    from scflow2.geometry import perturb_pose
+
+    T0 = perturb_pose(frame.T_init, 5.0, 0.005, np.random.default_rng(2))
+    d = scflow2.default_model_dir()
+
+    def run(**kw):
+        return PoseRefiner.from_onnx(d, config=RefinerConfig(guard_min_confidence=0.999, **kw)).refine(
+            frame.rgb, frame.depth, frame.K, frame.mesh, T0)
+
+    kept = run(guard_override_score=0.4)
+    assert kept.status is Status.OK and kept.chosen != "initial" and kept.score >= 0.4
+    assert np.linalg.norm(kept.pose[:3, 3] - frame.T_gt[:3, 3]) < np.linalg.norm(T0[:3, 3] - frame.T_gt[:3, 3])
+    for off in (run(guard_override_score=None), run(guard_override_score=1.0)):
+        assert off.status is Status.DIVERGED and "confidence" in off.message
+        assert off.chosen in ("initial", "polished", "registered")

@@ -84,6 +84,16 @@ class RefinerConfig:
     # (AUC 0.86 for "made the pose worse"; fires on 7.9 %, of which 10 of 19 made the pose worse and
     # none refined to ADD < 0.1 d).
     guard_min_confidence: float | None = None
+    # a network pose the guard rejected goes on as a candidate after all (status OK; selection,
+    # polish and rescue as usual) when the observed depth supports it: its pose_score >= this
+    # (None: never). The guard fires on ~11 % of paper-jitter poses, mostly rightly, but some
+    # moved far because the initial depth was far off. 0.4 chosen on seeds 0 and 3
+    # (`benchmarks/refiner_variants.py ... paper 64 ... SEED`: paper-jitter ADD < 0.1 d 92.2 ->
+    # 92.2 / 67.2 -> 70.3 %; seed 3 noise L10 / L30 / L50 AR 96.2 / 82.2 / 45.6 -> 96.2 / 84.2 /
+    # 45.7, degraded unchanged; 0.5: 70.3 % but L30 unchanged, 0.6: 68.8 %), confirmed on held-out
+    # seeds 1 (64 frames) and 2 (128): AR 79.7 -> 80.6 and 83.7 -> 85.6, ADD < 0.1 d 75.0 -> 75.0
+    # and 80.5 -> 82.0 %, degraded unchanged.
+    guard_override_score: float | None = 0.4
 
     def __post_init__(self):
         if not (0.5 <= self.rho <= 4.0):
@@ -98,6 +108,8 @@ class RefinerConfig:
             raise InputError(f"RefinerConfig.select_margin must be in [0, 1), got {self.select_margin}.")
         if not 0.0 <= self.min_score <= 1.0:
             raise InputError(f"RefinerConfig.min_score must be a score in [0, 1], got {self.min_score}.")
+        if self.guard_override_score is not None and not 0.0 < self.guard_override_score <= 1.0:
+            raise InputError(f"RefinerConfig.guard_override_score must be None or in (0, 1], got {self.guard_override_score}.")
         if self.guard_min_confidence is not None and not 0.0 <= self.guard_min_confidence < 1.0:
             raise InputError(f"RefinerConfig.guard_min_confidence must be in [0, 1), got {self.guard_min_confidence}.")
 
@@ -239,6 +251,8 @@ class PoseRefiner:
         for i, p in enumerate(preps):  # guard, then score / polish / register (section 2, step 7)
             conf = confidences[i][-1] if confidences[i] else None
             pose, status = self._guard(P0s[i], trajectories[i][-1], prepared_meshes[i].diameter, p.status, conf)
+            if status is Status.DIVERGED and self._depth_supports(prepared_meshes[i], p, trajectories[i][-1]):
+                pose, status = trajectories[i][-1].copy(), p.status
             picks.append((status, *self._select(prepared_meshes[i], p, P0s[i], [("network", pose)], status)))
         if n_iter:
             self._hypotheses(rgb, depth, K, prepared_meshes, preps, P0s, picks, n_iter)
@@ -325,6 +339,13 @@ class PoseRefiner:
             if confidence is not None and confidence < self.min_confidence:
                 return P0.copy(), Status.DIVERGED
         return P.copy(), status
+
+    def _depth_supports(self, mesh: PreparedMesh, p: _Prepared, P: np.ndarray) -> bool:
+        """config.guard_override_score: does the observed depth support a pose the guard rejected?"""
+        th = self.config.guard_override_score
+        if th is None or not self.config.select_by_score or p.status is not Status.OK or not np.all(np.isfinite(P)):
+            return False
+        return pose_score(mesh, p.K_crop, P, p.depth_crop, stride=SCORE_STRIDE).score >= th
 
     def _network(self, rgb, depth, K, meshes: list[PreparedMesh], preps: list[_Prepared], n_iter: int, passes: int,
                  stage: dict) -> tuple[list[list[np.ndarray]], list[list[float]]]:
