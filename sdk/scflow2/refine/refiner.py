@@ -84,15 +84,16 @@ class RefinerConfig:
     # (AUC 0.86 for "made the pose worse"; fires on 7.9 %, of which 10 of 19 made the pose worse and
     # none refined to ADD < 0.1 d).
     guard_min_confidence: float | None = None
-    # a network pose the guard rejected goes on as a candidate after all (status OK; selection,
-    # polish and rescue as usual) when the observed depth supports it: its pose_score >= this
-    # (None: never). The guard fires on ~11 % of paper-jitter poses, mostly rightly, but some
-    # moved far because the initial depth was far off. 0.4 chosen on seeds 0 and 3
-    # (`benchmarks/refiner_variants.py ... paper 64 ... SEED`: paper-jitter ADD < 0.1 d 92.2 ->
-    # 92.2 / 67.2 -> 70.3 %; seed 3 noise L10 / L30 / L50 AR 96.2 / 82.2 / 45.6 -> 96.2 / 84.2 /
-    # 45.7, degraded unchanged; 0.5: 70.3 % but L30 unchanged, 0.6: 68.8 %), confirmed on held-out
-    # seeds 1 (64 frames) and 2 (128): AR 79.7 -> 80.6 and 83.7 -> 85.6, ADD < 0.1 d 75.0 -> 75.0
-    # and 80.5 -> 82.0 %, degraded unchanged.
+    # a network pose the guard rejected for low confidence or a large rotation goes on as a
+    # candidate after all (status OK; selection, polish and rescue as usual) when the observed
+    # depth supports it: its pose_score >= this (None: never). Not for a move further than
+    # guard_max_shift_diameters: allowing that too gained 2 more paper-jitter frames of 192, but
+    # moved LM-O's wrong ape detection 1.25 d onto another surface. The guard fires on ~11 % of
+    # paper-jitter poses, mostly rightly. 0.4 chosen on seeds 0 and 3 (`benchmarks/
+    # refiner_variants.py ... paper 64 ... SEED`; 0.5 / 0.6 gained less), checked on held-out
+    # seeds 1 (64 frames) and 2 (128): paper-jitter AR 79.7 -> 80.6 and 83.7 -> 85.0, ADD < 0.1 d
+    # 75.0 -> 75.0 and 80.5 -> 81.2 %; seed 3 noise L30 AR 82.2 -> 84.2 (L10, L50 unchanged);
+    # degraded unchanged everywhere.
     guard_override_score: float | None = 0.4
 
     def __post_init__(self):
@@ -341,9 +342,12 @@ class PoseRefiner:
         return P.copy(), status
 
     def _depth_supports(self, mesh: PreparedMesh, p: _Prepared, P: np.ndarray) -> bool:
-        """config.guard_override_score: does the observed depth support a pose the guard rejected?"""
+        """config.guard_override_score: does the observed depth support a pose the guard rejected
+        (for its confidence or rotation, not for moving further than the object's size)?"""
         th = self.config.guard_override_score
         if th is None or not self.config.select_by_score or p.status is not Status.OK or not np.all(np.isfinite(P)):
+            return False
+        if np.linalg.norm(P[:3, 3] - p.P0[:3, 3]) > self.config.guard_max_shift_diameters * mesh.diameter:
             return False
         return pose_score(mesh, p.K_crop, P, p.depth_crop, stride=SCORE_STRIDE).score >= th
 
