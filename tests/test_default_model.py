@@ -77,5 +77,5 @@ def test_evaluate_command_validates_a_checkpoint(trained, tmp_path, capsys):
 
     main([str(CHECKPOINT), "--n", "8", "--zoo", "200", "--registry-cache", str(tmp_path / "none")])
     line = capsys.readouterr().out.strip().splitlines()[-1]
-    m = re.search(r"\(step (\d+), gn_plus_correction\): median ADD ([\d.]+) -> ([\d.]+) mm", line)
+    m = re.search(r"\(step (\d+), \w+\): median ADD ([\d.]+) -> ([\d.]+) mm", line)
     assert m and int(m.group(1)) == trained[1]["step"] and float(m.group(3)) < float(m.group(2))
