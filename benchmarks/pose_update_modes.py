@@ -8,8 +8,8 @@ history (novel meshes, paper jitter, `training/evaluate.py`) is tabulated and pl
 
 Variants (`--variants`, default the three modes): regressor (the paper: the pose regressor
 alone sets the update), gauss_newton (the dense SE(3) layer's rigid update only),
-gn_plus_correction (Gauss-Newton base + regressor correction: the shipped default);
-also no_shape_constraint and no_scene_flow (the paper's ablations, on the default mode).
+gn_plus_correction (Gauss-Newton base + regressor correction: the default until gauss_newton replaced it);
+also no_shape_constraint and no_scene_flow (the paper's ablations, on gn_plus_correction).
 Runs live in runs/modes/<variant> and resume if stopped.
 """
 

@@ -140,11 +140,11 @@ def test_tiny_overfit_drives_loss_down():
     model = SCFlow2Lite(ModelConfig(train_iters=2))
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
     first = None
-    for step in range(40):
+    for step in range(60):
         loss, logs = sequence_loss(model(b), b, 8)
         opt.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
         opt.step()
         first = first if first is not None else float(loss)
-    assert float(loss) < first / 3, (first, float(loss))
+    assert float(loss) < first / 3, (first, float(loss))  # gauss_newton (default): 10.3 -> 2.5

@@ -208,7 +208,7 @@ def test_hypotheses_rescue_only_replaces_a_pose_with_a_clearly_better_one(frame)
 
 
 def test_hypotheses_rescue_a_wrong_basin(frame):
-    """Demo frame, start 35 deg / 20 mm off the ground truth (seed 3): without the rescue the
+    """Demo frame, start 45 deg / 20 mm off the ground truth (seed 1): without the rescue the
     refiner ends in a wrong basin (ADD > 0.1 d); with it (the default) a rotated start wins
     and reaches ADD < 0.1 d. Across seeds 0-9 it never turns a success into a failure."""
     from scflow2 import HypothesisConfig
@@ -222,11 +222,11 @@ def test_hypotheses_rescue_a_wrong_basin(frame):
     add = lambda T: np.linalg.norm(pts @ (T[:3, :3] - frame.T_gt[:3, :3]).T + (T[:3, 3] - frame.T_gt[:3, 3]), axis=1).mean()  # noqa: E731
     ok_on, ok_off = [], []
     for seed in range(10):
-        T0 = perturb_pose(frame.T_gt, 35.0, 0.02, np.random.default_rng(seed))
+        T0 = perturb_pose(frame.T_gt, 45.0, 0.02, np.random.default_rng(seed))
         a, b = off.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0), on.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0)
         ok_off.append(add(a.pose) < 0.1 * pm.diameter)
         ok_on.append(add(b.pose) < 0.1 * pm.diameter)
-        if seed == 3:
+        if seed == 1:  # (the gauss_newton model solves every 35 deg start of seeds 0-19 without it)
             assert b.chosen == "hypothesis" and ok_on[-1] and not ok_off[-1]
     assert all(on_ or not off_ for on_, off_ in zip(ok_on, ok_off)) and sum(ok_on) > sum(ok_off)
 

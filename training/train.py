@@ -78,7 +78,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--warmup", type=int, default=500)
     p.add_argument("--iters", type=int, default=4, help="refinement iterations in training (and the test default)")
-    p.add_argument("--pose-update", choices=[m.value for m in PoseUpdateMode], default=PoseUpdateMode.GN_PLUS_CORRECTION.value)
+    p.add_argument("--pose-update", choices=[m.value for m in PoseUpdateMode], default=PoseUpdateMode.GAUSS_NEWTON.value)
     p.add_argument("--no-shape-constraint", action="store_true")
     p.add_argument("--no-scene-flow", action="store_true")
     p.add_argument("--official-depth-residual", action="store_true")

@@ -33,7 +33,9 @@ class ModelConfig:
     ae_dim: int = 8
     gn_damping: float = 2.5  # official 10 at 32x32 cells; scaled by N / 1024
     gn_lm: float = 1e-4
-    pose_update: PoseUpdateMode = PoseUpdateMode.GN_PLUS_CORRECTION
+    # the shipped default: Gauss-Newton alone learned fastest at equal compute (benchmarks/pose_update_modes*)
+    # and its full run beat the gn_plus_correction default (training/checkpoints/default/TRAINING.json)
+    pose_update: PoseUpdateMode = PoseUpdateMode.GAUSS_NEWTON
     shape_constraint: bool = True  # lookup at the pose-induced flow (False: at the previous aux flow)
     scene_flow: bool = True  # pose head on the SE(3) field (False: on the GRU hidden state)
     depth_residual: DepthResidual = DepthResidual.METRIC

@@ -80,8 +80,8 @@ class RefinerConfig:
     # network confidence (mean GN weight, last iteration) below this: diverged. None = the model's
     # own calibrated value (manifest "calibration": {"guard_min_confidence": ...}, written by
     # `python benchmarks/confidence_study.py MODEL N --write T` from 240 noise-sweep cases, L5-L50,
-    # network only); no confidence check for a model without one. For the bundled model: 0.015
-    # (AUC 0.86 for "made the pose worse"; fires on 7.9 %, of which 10 of 19 made the pose worse and
+    # network only); no confidence check for a model without one. For the bundled model: 0.010
+    # (AUC 0.87 for "made the pose worse"; fires on 7.9 %, of which 9 of 19 made the pose worse and
     # none refined to ADD < 0.1 d).
     guard_min_confidence: float | None = None
     # a network pose the guard rejected for low confidence or a large rotation goes on as a
