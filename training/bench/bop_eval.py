@@ -65,6 +65,7 @@ def _bop_obj_ids(ds: BopDataset, estimates: Sequence[BopEstimate]) -> list[int]:
     images = {(e.scene_id, e.im_id) for e in estimates}
     return sorted({e.obj_id for e in estimates} | {g.obj_id for s, i in images for g in ds.gt(s, i)})
 
+
 def _targets(ds: BopDataset, scene: int, im: int) -> list:
     """The GT instances of an image that count as targets (visib_fract >= MIN_VISIB_FRACT when known)."""
     gts, info = ds.gt(scene, im), ds.gt_info(scene, im)
