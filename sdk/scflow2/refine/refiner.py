@@ -46,7 +46,8 @@ class Status(str, Enum):
     OUT_OF_IMAGE = "out_of_image"  # the crop does not overlap the image: initial pose returned
     NOT_VISIBLE = "not_visible"  # the mesh renders to no grid cell at the initial pose
     NO_DEPTH = "no_depth"  # no valid depth inside the crop: refined from RGB only
-    DIVERGED = "diverged"  # the refined pose was implausible (guard): initial pose returned
+    DIVERGED = "diverged"  # the network's pose was implausible (guard): the result comes from the
+    # initial pose (itself or its depth polish / registration)
     INVALID_POSE = "invalid_pose"  # the initial pose cannot be cropped (part behind the camera, < 4 px)
 
 
