@@ -115,3 +115,22 @@ def test_samples_run(tmp_path, script, extra):
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert out.is_dir() and any(out.iterdir())
+
+
+def test_overlay_crop_around_the_silhouettes():
+    """draw_overlay(crop_side=S): an S x S picture around the contours, also for an object cut by
+    the image border (padded, not clipped); without it the full frame."""
+    from scflow2.demo import sample_frame
+    from scflow2.overlay import AFTER_BGR, BEFORE_BGR, draw_overlay
+
+    f = sample_frame(0)
+    layers = [(f.mesh, f.T_init, BEFORE_BGR, "before"), (f.mesh, f.T_gt, AFTER_BGR, "after")]
+    full = draw_overlay(f.rgb, f.K, layers)
+    assert full.shape == (*f.rgb.shape[:2], 3)
+    crop = draw_overlay(f.rgb, f.K, layers, crop_side=200)
+    assert crop.shape == (200, 200, 3)
+    below_legend = crop[60:]  # both contours are in the picture, not only the legend's text
+    assert np.any(np.all(below_legend == AFTER_BGR, axis=-1)) and np.any(np.all(below_legend == BEFORE_BGR, axis=-1))
+    edge = f.T_gt.copy()
+    edge[0, 3] += edge[2, 3] * (f.rgb.shape[1] - f.K[0, 2]) / f.K[0, 0]  # centre on the right image border
+    assert draw_overlay(f.rgb, f.K, [(f.mesh, edge, AFTER_BGR, "at the border")], crop_side=128).shape == (128, 128, 3)

@@ -20,17 +20,29 @@ def contour_mask(mesh: PreparedMesh, K: np.ndarray, T_cam_obj: np.ndarray, size:
 
 
 def draw_overlay(rgb: np.ndarray, K: np.ndarray, layers: Sequence[tuple[PreparedMesh, np.ndarray, tuple, str]],
-                 title: str | None = None) -> np.ndarray:
+                 title: str | None = None, crop_side: int | None = None) -> np.ndarray:
     """rgb: (H, W, 3) uint8 RGB; layers: (mesh, T_cam_obj, BGR colour, label) -> (H, W, 3) uint8
-    BGR image (for cv2.imwrite) with each silhouette's contour drawn and a legend."""
+    BGR image (for cv2.imwrite) with each silhouette's contour drawn and a legend. crop_side: a
+    (crop_side, crop_side) image instead, a square around all silhouettes (padded past the
+    image border), for objects small in the frame."""
     img = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
     img = (img * 0.75).astype(np.uint8)
+    masks = [contour_mask(mesh, K, T, rgb.shape[:2]).astype(np.uint8) for mesh, T, _, _ in layers]
+    pad, box = 0, None
+    if crop_side is not None and np.any(masks):
+        ys, xs = np.nonzero(np.any(masks, axis=0))
+        r = 0.6 * max(np.ptp(xs), np.ptp(ys)) + 10
+        pad = int(r) + 1  # pad so that a crop near the border stays square
+        img = cv2.copyMakeBorder(img, pad, pad, pad, pad, cv2.BORDER_CONSTANT)
+        box = (int(xs.mean() - r) + pad, int(ys.mean() - r) + pad, int(2 * r))  # x0, y0, side in the padded image
     legend = {}
-    for mesh, T, colour, label in layers:
-        m = contour_mask(mesh, K, T, rgb.shape[:2]).astype(np.uint8)
+    for m, (_, _, colour, label) in zip(masks, layers):
         contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-        cv2.drawContours(img, contours, -1, colour, 2, cv2.LINE_AA)
+        cv2.drawContours(img, [c + pad for c in contours], -1, colour, 2, cv2.LINE_AA)
         legend[label] = colour
+    if box is not None:
+        x0, y0, side = box
+        img = cv2.resize(img[y0:y0 + side, x0:x0 + side], (crop_side, crop_side), interpolation=cv2.INTER_AREA)
     y = 22
     if title:
         cv2.putText(img, title, (10, y), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 1, cv2.LINE_AA)

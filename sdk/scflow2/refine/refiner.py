@@ -252,8 +252,8 @@ class PoseRefiner:
         picks = []
         for i, p in enumerate(preps):  # guard, then score / polish / register (section 2, step 7)
             conf = confidences[i][-1] if confidences[i] else None
-            pose, status = self._guard(P0s[i], trajectories[i][-1], prepared_meshes[i].diameter, p.status, conf)
-            if status is Status.DIVERGED and self._depth_supports(prepared_meshes[i], p, trajectories[i][-1]):
+            pose, status, why = self._guard(P0s[i], trajectories[i][-1], prepared_meshes[i].diameter, p.status, conf)
+            if why in ("rotated", "confidence") and self._depth_supports(prepared_meshes[i], p, trajectories[i][-1]):
                 pose, status = trajectories[i][-1].copy(), p.status
             picks.append((status, *self._select(prepared_meshes[i], p, P0s[i], [("network", pose)], status)))
         if n_iter:
@@ -326,29 +326,28 @@ class PoseRefiner:
     _guard_reason = "the refined pose was implausible (moved or rotated too far, or low network confidence); initial pose kept"
 
     def _guard(self, P0: np.ndarray, P: np.ndarray, diameter: float, status: Status,
-               confidence: float | None = None) -> tuple[np.ndarray, Status]:
+               confidence: float | None = None) -> tuple[np.ndarray, Status, str]:
         """Divergence guard: a non-finite pose is never returned; with config.guard, neither is
         one that moved further than the object's size, rotated implausibly far, or that the
         network itself was not confident of (confidence < self.min_confidence: the config's value or
-        the model's calibrated one)."""
+        the model's calibrated one). -> (pose, status, why: "" or "non-finite", "moved",
+        "rotated", "confidence")."""
         if not np.all(np.isfinite(P)):
-            return P0.copy(), Status.DIVERGED
+            return P0.copy(), Status.DIVERGED, "non-finite"
         if self.config.guard and status in (Status.OK, Status.NO_DEPTH):
-            shift = np.linalg.norm(P[:3, 3] - P0[:3, 3])
-            angle = rotation_angle_deg(P[:3, :3] @ P0[:3, :3].T)
-            if shift > self.config.guard_max_shift_diameters * diameter or angle > self.config.guard_max_rotation_deg:
-                return P0.copy(), Status.DIVERGED
+            if np.linalg.norm(P[:3, 3] - P0[:3, 3]) > self.config.guard_max_shift_diameters * diameter:
+                return P0.copy(), Status.DIVERGED, "moved"
+            if rotation_angle_deg(P[:3, :3] @ P0[:3, :3].T) > self.config.guard_max_rotation_deg:
+                return P0.copy(), Status.DIVERGED, "rotated"
             if confidence is not None and confidence < self.min_confidence:
-                return P0.copy(), Status.DIVERGED
-        return P.copy(), status
+                return P0.copy(), Status.DIVERGED, "confidence"
+        return P.copy(), status, ""
 
     def _depth_supports(self, mesh: PreparedMesh, p: _Prepared, P: np.ndarray) -> bool:
         """config.guard_override_score: does the observed depth support a pose the guard rejected
-        (for its confidence or rotation, not for moving further than the object's size)?"""
+        (the caller passes only those rejected for their confidence or rotation)?"""
         th = self.config.guard_override_score
-        if th is None or not self.config.select_by_score or p.status is not Status.OK or not np.all(np.isfinite(P)):
-            return False
-        if np.linalg.norm(P[:3, 3] - p.P0[:3, 3]) > self.config.guard_max_shift_diameters * mesh.diameter:
+        if th is None or not self.config.select_by_score or p.status is not Status.OK:
             return False
         return pose_score(mesh, p.K_crop, P, p.depth_crop, stride=SCORE_STRIDE).score >= th
 
@@ -394,7 +393,7 @@ class PoseRefiner:
         props: dict[int, list[tuple[str, np.ndarray]]] = {i: [(picks[i][3], picks[i][1])] for i in rescue}
         for (i, _), traj, conf in zip(starts, ends, confs):  # guarded end poses of the starts that ran
             if len(traj) > 1:
-                end, st = self._guard(P0s[i], traj[-1], meshes[i].diameter, Status.OK, conf[-1] if conf else None)
+                end, st, _ = self._guard(P0s[i], traj[-1], meshes[i].diameter, Status.OK, conf[-1] if conf else None)
                 if st is Status.OK:
                     props[i].append(("hypothesis", end))
         for i in rescue:
