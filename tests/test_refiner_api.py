@@ -52,7 +52,8 @@ def test_one_uncroppable_object_does_not_stop_the_others(refiner, frame):
                                        ({"guard_max_shift_diameters": 0}, "guard"),
                                        ({"guard_min_confidence": 1.5}, "confidence"),
                                        ({"guard_override_score": 0.0}, "guard_override_score"),
-                                       ({"select_margin": -0.1}, "select_margin"), ({"min_score": 1.5}, "min_score"), ({"passes": 0}, "passes")])
+                                       ({"select_margin": -0.1}, "select_margin"), ({"min_score": 1.5}, "min_score"), ({"passes": 0}, "passes"),
+                                       ({"polish_initial_min_move": -1.0}, "polish_initial_min_move")])
 def test_config_is_validated(kw, match):
     with pytest.raises(InputError, match=match):
         RefinerConfig(**kw)
@@ -264,3 +265,43 @@ def test_guard_override_keeps_a_guarded_pose_the_depth_supports(frame):
     for off in (run(guard_override_score=None), run(guard_override_score=1.0)):
         assert off.status is Status.DIVERGED and "confidence" in off.message
         assert off.chosen in ("initial", "polished", "registered")
+
+
+def test_polish_initial_keeps_a_small_input_error_against_a_pose_that_only_scores_alike():
+    """A square prism seen so that a 90 deg turn about its axis gives the same depth: the
+    network's pose (forced to that turn of the truth) scores like the truth. With polish_initial
+    (default) the initial pose's own polish (3 deg / 3 mm start) scores as well, so the turned
+    pose is not clearly better and the input's polish is returned; without it, the turned pose
+    beats the unpolished input and comes back 90 deg off."""
+    from scflow2.demo import DEMO_K, pose_errors
+    from scflow2.geometry import perturb_pose, so3_exp
+    from scflow2.render import Light, render_scene
+
+    prism = PreparedMesh(trimesh.creation.box(extents=(0.06, 0.06, 0.10)))
+    T_gt = make_pose(so3_exp([0.5, 0.2, 0.1]), [0.0, 0.0, 0.6])
+    table = PreparedMesh(trimesh.creation.box(extents=(2.0, 2.0, 0.01)))
+    r = render_scene([(prism, T_gt), (table, make_pose(so3_exp([0.3, 0, 0]), [0, 0, 0.7]))], DEMO_K, (480, 640),
+                     light=Light(direction=(0.3, -0.5, -0.8)))
+    rng = np.random.default_rng(0)
+    rgb = (r.rgb * 255).astype(np.uint8)
+    depth = np.where(r.mask, r.depth + rng.normal(0, 0.0005, r.depth.shape), 0).astype(np.float32)
+    T0 = perturb_pose(T_gt, 3.0, 0.003, np.random.default_rng(1))
+    T_turned = T_gt @ make_pose(so3_exp([0, 0, np.pi / 2]), [0, 0, 0])
+    d = scflow2.default_model_dir()
+
+    def run(on: bool):
+        ref = PoseRefiner.from_onnx(d, config=RefinerConfig(polish_initial=on))
+        C = make_pose(np.eye(3), ref.prepare_mesh(prism).centred[1])
+        network = ref._network
+
+        def turned(*a, **k):  # the network "lands" on the turned pose
+            traj, conf = network(*a, **k)
+            traj[0][-1] = T_turned @ C
+            return traj, conf
+        ref._network = turned
+        return ref.refine(rgb, depth, DEMO_K, prism, T0)
+
+    on, off = run(True), run(False)
+    assert on.chosen == "polished initial" and pose_errors(prism, on.pose, T_gt)["rot_deg"] < 2.0
+    assert off.chosen in ("network", "polished") and pose_errors(prism, off.pose, T_gt)["rot_deg"] > 80.0
+    assert on.score >= off.score - 0.03  # (within the margin of the turned pose)

@@ -10,6 +10,8 @@ import shlex
 from pathlib import Path
 from typing import Sequence
 
+from scflow2.refine.refiner import CHOSEN
+
 from .protocol import LEVELS, LMO_SYMMETRIC, N_MODEL_POINTS, PAPER_INIT_AR, PAPER_REFINED_AR, PROTOCOL_CHECK_AR
 
 
@@ -98,10 +100,9 @@ def write_sweep_report(out: Path, res: dict, meta: dict) -> None:
               "Times are wall-clock on this machine under `nice` with other jobs running."]
     for name, per_level in res.get("selection", {}).items():
         lines += ["", f"Which pose `{name}` returned (share of instances) and how often the divergence guard fired:", "",
-                  "| level | initial | network | polished | registered | guard fired |", "|---|---|---|---|---|---|"]
+                  "| level | " + " | ".join(CHOSEN) + " | guard fired |", "|---|" + "---|" * (len(CHOSEN) + 1)]
         for L, r in per_level.items():
-            lines.append(f"| {L} | {r['initial']:.2f} | {r['network']:.2f} | {r['polished']:.2f} | "
-                         f"{r.get('registered', 0.0):.2f} | {r['guard']:.2f} |")
+            lines.append(f"| {L} | " + " | ".join(f"{r.get(k, 0.0):.2f}" for k in CHOSEN) + f" | {r['guard']:.2f} |")
     if meta.get("skipped"):
         lines += ["", f"Skipped rows: {meta['skipped']}"]
     (out / "noise_sweep.md").write_text("\n".join(lines) + "\n")

@@ -20,6 +20,7 @@ from typing import Sequence
 import numpy as np
 
 from scflow2.bop import write_results_csv
+from scflow2.refine.refiner import CHOSEN
 from scflow2.metrics import (
     MSPD_REF_WIDTH_PX, MSPD_THETAS_PX, MSSD_THETAS, VSD_TAUS, VSD_THETAS, add, adds, average_recall, mspd, mssd,
     rotation_error_deg, sphere_projections_overlap, translation_error_m, vsd,
@@ -292,9 +293,6 @@ def _run_meta(args: argparse.Namespace, command: str, n: int, levels: list, mesh
             "frames": [{"instance": f.index, "mesh": f.name, "obj_id": f.obj_id, "diameter_m": f.diameter,
                         "K": f.K.tolist(), "T_gt": f.T_gt.tolist(), "occlusion": f.occlusion,
                         "visib_fract": f.visib_fract} for f in frames]}
-
-
-CHOSEN = ("initial", "network", "polished", "registered", "hypothesis")  # RefineResult.chosen values
 
 
 def selection_rates(methods: dict[str, Method]) -> dict:

@@ -71,6 +71,16 @@ class RefinerConfig:
     # (noise-sweep frames, 40 per level, `benchmarks/refiner_variants.py`): degraded share L30
     # 5.0 -> 2.5 %, L50 10.0 -> 7.5 %, AR unchanged at L10-L50 (-0.1), L5 99.5 -> 98.9
     select_margin: float = 0.03
+    # also polish the initial pose when another candidate scored best, and hold the others to
+    # the margin against the better of the two, so that a small input error is not traded for a
+    # network pose that merely scores alike (a depth-ambiguous handle, say). Measured on the
+    # noise sweep's seed-0 frames (64 per level, `benchmarks/refiner_variants.py`): degraded L3
+    # 1.6 -> 0 %, L10 3.1 -> 1.6 %, AR L3 / L5 / L10 99.3 / 98.4 / 96.5 -> 99.6 / 98.7 / 98.0, L30 /
+    # L50 unchanged; gating it on the initial pose's score (>= 0.3 or 0.5) lost the L10 gain
+    polish_initial: bool = True
+    # ... only when the best candidate moved some point of the object's box further than this x
+    # the diameter from the initial pose (closer, its own polish stands for both)
+    polish_initial_min_move: float = 0.05
     # nor if it scores below this (the depth supports none of the candidates). 0.3 measured (noise-
     # sweep frames, 40 per level, L3-L50): degraded L40 2 -> 1, L50 2 -> 1 of 40, successes unchanged
     # (0.2-0.4 alike; 0.5 loses successes at L20-L50)
@@ -106,6 +116,8 @@ class RefinerConfig:
             raise InputError(f"RefinerConfig.iterations must be None or an int in [0, {MAX_ITERATIONS}], got {self.iterations!r}.")
         if self.guard_max_shift_diameters <= 0 or self.guard_max_rotation_deg <= 0:
             raise InputError("RefinerConfig guard thresholds must be positive.")
+        if not self.polish_initial_min_move >= 0.0:
+            raise InputError(f"RefinerConfig.polish_initial_min_move must be >= 0 (diameters), got {self.polish_initial_min_move}.")
         if not 0.0 <= self.select_margin < 1.0:
             raise InputError(f"RefinerConfig.select_margin must be in [0, 1), got {self.select_margin}.")
         if not 0.0 <= self.min_score <= 1.0:
@@ -116,12 +128,17 @@ class RefinerConfig:
             raise InputError(f"RefinerConfig.guard_min_confidence must be in [0, 1), got {self.guard_min_confidence}.")
 
 
+# RefineResult.chosen values: which candidate was returned
+CHOSEN = ("initial", "polished initial", "network", "polished", "registered", "hypothesis")
+
+
 @dataclass(frozen=True)
 class RefineResult:
     """pose: (4, 4) float64 T_cam_obj, metres; poses: the pose after every iteration
     (poses[0] is the initial pose, then one per network iteration of every pass); score: the
     depth/edge agreement in [0, 1] of the returned pose (score.pose_score); chosen: which
-    candidate was returned ("initial", "network", "polished", "registered", or "hypothesis":
+    candidate was returned (CHOSEN: "initial", "polished initial" (the initial pose's depth polish
+    when another candidate had scored best), "network", "polished", "registered", or "hypothesis":
     the multi-start rescue's pose, hypotheses.py); confidence: the network's own confidence
     after its last iteration (mean Gauss-Newton weight over the valid grid cells, in (0, 1);
     None when the network did not run or the model has no confidence output); timings_ms:
@@ -307,9 +324,11 @@ class PoseRefiner:
         j = int(np.argmax(scores))
         t1 = time.perf_counter()
         cfg = self.config.polish
-        pol = polish_pose(mesh, p.K_crop, cands[j], p.depth_crop, cfg, ren=renders[j] if cfg.render_stride == s else None)
-        if pol.status is PolishStatus.OK:
-            add("polished", pol.pose, j)
+        starts = [j] + ([0] if j and self._polish_initial_too(mesh, P0, cands[j]) else [])
+        for b in starts:  # the best candidate's polish, and the initial pose's own
+            pol = polish_pose(mesh, p.K_crop, cands[b], p.depth_crop, cfg, ren=renders[b] if cfg.render_stride == s else None)
+            if pol.status is PolishStatus.OK:
+                add("polished" if b == starts[0] else "polished initial", pol.pose, b)
         t2 = time.perf_counter()
         j, reg_cfg = int(np.argmax(scores)), self.config.register
         if reg_cfg.enabled and scores[j] < reg_cfg.rescue_below:
@@ -317,11 +336,25 @@ class PoseRefiner:
             if reg.status is PolishStatus.OK:
                 add("registered", reg.pose, j)
             j = int(np.argmax(scores))
-        if j and (scores[j] < scores[0] + self.config.select_margin or scores[j] < self.config.min_score):
-            j = 0  # not clearly better than the input, or no candidate the depth supports: keep it
+        i_in = names.index("polished initial") if "polished initial" in names else 0  # the input's best version
+        if j != i_in and scores[j] < scores[i_in] + self.config.select_margin:
+            j = i_in  # not clearly better than the input (or its polish): keep that
+        if j and scores[j] < self.config.min_score:
+            j = 0  # no candidate the depth supports: keep the input
         t3 = time.perf_counter()
         return cands[j].copy(), float(scores[j]), names[j], {
             "score_ms": (t1 - t0) * 1e3, "polish_ms": (t2 - t1) * 1e3, "register_ms": (t3 - t2) * 1e3}
+
+    def _polish_initial_too(self, mesh: PreparedMesh, P0: np.ndarray, T: np.ndarray) -> bool:
+        """Whether to polish the initial pose as well when candidate T scored best: when T moved
+        some point of the object's box further than config.polish_initial_min_move x the diameter
+        from P0 (the box corners bound the move of every point of the object)."""
+        cfg = self.config
+        if not cfg.polish_initial:
+            return False
+        c = mesh.bbox_corners
+        move = np.linalg.norm(c @ (T[:3, :3] - P0[:3, :3]).T + (T[:3, 3] - P0[:3, 3]), axis=1).max()
+        return bool(move > cfg.polish_initial_min_move * mesh.diameter)
 
     _guard_reason = "the refined pose was implausible (moved or rotated too far, or low network confidence); initial pose kept"
 
