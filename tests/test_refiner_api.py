@@ -14,6 +14,7 @@ import scflow2
 from scflow2 import InputError, ModelLoadError, PoseRefiner, RefinerConfig, Status
 from scflow2.demo import sample_frame
 from scflow2.geometry import make_pose
+from scflow2.refine.refiner import CHOSEN
 from scflow2.render import Appearance, PreparedMesh
 
 
@@ -105,7 +106,7 @@ def test_registration_rescue_only_adds_a_better_candidate(frame):
     a = forced.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0)
     b = off.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0)
     assert a.score >= b.score and a.timings_ms["register_ms"] > 0.5 and b.timings_ms["register_ms"] < 0.5
-    assert b.chosen != "registered" and a.chosen in ("initial", "network", "polished", "registered")
+    assert b.chosen != "registered" and a.chosen in CHOSEN and a.chosen != "hypothesis"
 
 
 def test_two_passes_continue_from_the_first(frame):
@@ -201,7 +202,7 @@ def test_hypotheses_rescue_only_replaces_a_pose_with_a_clearly_better_one(frame)
         np.testing.assert_array_equal(a.pose, b.pose)
         assert "hypotheses_network_ms" not in a.timings_ms and c.timings_ms["hypotheses_network_ms"] > 0
         assert c.score >= a.score - 1e-12 and np.all(np.isfinite(c.pose))
-        assert c.chosen in ("initial", "network", "polished", "registered", "hypothesis")
+        assert c.chosen in CHOSEN
         many = forced.refine_many(frame.rgb, frame.depth, frame.K, [frame.mesh, frame.mesh], [T0, T0])
         for m in many:  # batched onnxruntime numerics differ by ~1e-7, the NN registration can grow that
             assert m.chosen == c.chosen

@@ -76,7 +76,9 @@ class RefinerConfig:
     # network pose that merely scores alike (a depth-ambiguous handle, say). Measured on the
     # noise sweep's seed-0 frames (64 per level, `benchmarks/refiner_variants.py`): degraded L3
     # 1.6 -> 0 %, L10 3.1 -> 1.6 %, AR L3 / L5 / L10 99.3 / 98.4 / 96.5 -> 99.6 / 98.7 / 98.0, L30 /
-    # L50 unchanged; gating it on the initial pose's score (>= 0.3 or 0.5) lost the L10 gain
+    # L50 unchanged; gating it on the initial pose's score (>= 0.3 or 0.5) lost the L10 gain, and
+    # on the best candidate's lead over the initial pose (<= 0.1 / 0.2 / 0.35) lost it too (AR L10
+    # 96.5 / 96.5 / 97.8). Cost: one more polish and score, 6.9 -> 13.7 ms on the sample frame (idle)
     polish_initial: bool = True
     # ... only when the best candidate moved some point of the object's box further than this x
     # the diameter from the initial pose (closer, its own polish stands for both)
