@@ -71,22 +71,25 @@ class RefinerConfig:
     # (noise-sweep frames, 40 per level, `benchmarks/refiner_variants.py`): degraded share L30
     # 5.0 -> 2.5 %, L50 10.0 -> 7.5 %, AR unchanged at L10-L50 (-0.1), L5 99.5 -> 98.9
     select_margin: float = 0.03
-    # also polish the initial pose when another candidate scored best, and hold the others to
-    # the margin against the better of the two, so that a small input error is not traded for a
-    # network pose that merely scores alike (a depth-ambiguous handle, say). Measured on the
-    # noise sweep's seed-0 frames (64 per level, `benchmarks/refiner_variants.py`): degraded L3
-    # 1.6 -> 0 %, L10 3.1 -> 1.6 %, AR L3 / L5 / L10 99.3 / 98.4 / 96.5 -> 99.6 / 98.7 / 98.0, L30 /
-    # L50 unchanged; gating it on the initial pose's score (>= 0.3 or 0.5) lost the L10 gain, and
-    # on the best candidate's lead over the initial pose (<= 0.1 / 0.2 / 0.35) lost it too (AR L10
-    # 96.5 / 96.5 / 97.8). Cost: one more polish and score, 6.9 -> 13.7 ms on the sample frame (idle)
-    polish_initial: bool = True
-    # ... only when the best candidate moved some point of the object's box further than this x
-    # the diameter from the initial pose (closer, its own polish stands for both)
-    polish_initial_min_move: float = 0.05
     # nor if it scores below this (the depth supports none of the candidates). 0.3 measured (noise-
     # sweep frames, 40 per level, L3-L50): degraded L40 2 -> 1, L50 2 -> 1 of 40, successes unchanged
     # (0.2-0.4 alike; 0.5 loses successes at L20-L50)
     min_score: float = 0.3
+    # also polish the initial pose when another candidate scored best, and hold the others to
+    # the margin against the better of the two, so that a small input error is not traded for a
+    # pose that merely scores alike (a depth-ambiguous turn, say; test_refiner_api). Off by
+    # default: tuned on the noise sweep's seed-0 frames (64 per level, `benchmarks/refiner_
+    # variants.py`) it helped (AR L3 / L5 / L10 99.3 / 98.4 / 96.5 -> 99.6 / 98.7 / 98.0, degraded
+    # L3 1.6 -> 0 %, L10 3.1 -> 1.6 %), but on held-out seeds 1 and 2 it did not (AR L3..L50 seed 1
+    # 98.5 / 98.9 / 96.1 / 92.7 / 87.2 / 59.0 -> 98.9 / 98.5 / 96.7 / 91.5 / 86.7 / 58.2, seed 2
+    # 98.6 / 98.1 / 95.7 / 93.3 / 84.1 / 53.1 -> 98.6 / 97.9 / 95.3 / 92.7 / 83.2 / 53.1; degraded
+    # shares alike), and it costs one more polish and score (6.9 -> 13.7 ms on the sample frame,
+    # idle). Gating it on the initial pose's score (>= 0.3 / 0.5) or on the best candidate's lead
+    # over it (<= 0.1 / 0.2 / 0.35) lost the seed-0 L10 gain.
+    polish_initial: bool = False
+    # ... only when the best candidate moved some point of the object's box further than this x
+    # the diameter from the initial pose (closer, its own polish stands for both)
+    polish_initial_min_move: float = 0.05
     guard: bool = True  # keep the initial pose when the refined one is implausible
     guard_max_shift_diameters: float = 1.0  # moved further than this x the object diameter
     guard_max_rotation_deg: float = 90.0
@@ -139,8 +142,8 @@ class RefineResult:
     """pose: (4, 4) float64 T_cam_obj, metres; poses: the pose after every iteration
     (poses[0] is the initial pose, then one per network iteration of every pass); score: the
     depth/edge agreement in [0, 1] of the returned pose (score.pose_score); chosen: which
-    candidate was returned (CHOSEN: "initial", "polished initial" (the initial pose's depth polish
-    when another candidate had scored best), "network", "polished", "registered", or "hypothesis":
+    candidate was returned (CHOSEN: "initial", "polished initial" (the initial pose's depth polish,
+    with RefinerConfig.polish_initial), "network", "polished", "registered", or "hypothesis":
     the multi-start rescue's pose, hypotheses.py); confidence: the network's own confidence
     after its last iteration (mean Gauss-Newton weight over the valid grid cells, in (0, 1);
     None when the network did not run or the model has no confidence output); timings_ms:
