@@ -11,7 +11,7 @@ import pytest
 import trimesh
 
 import scflow2
-from scflow2 import InputError, ModelLoadError, PoseRefiner, RefinerConfig, Status
+from scflow2 import InputError, ModelLoadError, PoseRefiner, RefinerConfig, RegisterConfig, Status
 from scflow2.demo import sample_frame
 from scflow2.geometry import make_pose
 from scflow2.refine.refiner import CHOSEN
@@ -54,7 +54,8 @@ def test_one_uncroppable_object_does_not_stop_the_others(refiner, frame):
                                        ({"guard_min_confidence": 1.5}, "confidence"),
                                        ({"guard_override_score": 0.0}, "guard_override_score"),
                                        ({"select_margin": -0.1}, "select_margin"), ({"min_score": 1.5}, "min_score"), ({"passes": 0}, "passes"),
-                                       ({"polish_initial_min_move": -1.0}, "polish_initial_min_move")])
+                                       ({"polish_initial_min_move": -1.0}, "polish_initial_min_move"),
+                                       ({"polish_tolerance": -0.1}, "polish_tolerance")])
 def test_config_is_validated(kw, match):
     with pytest.raises(InputError, match=match):
         RefinerConfig(**kw)
@@ -306,3 +307,21 @@ def test_polish_initial_keeps_a_small_input_error_against_a_pose_that_only_score
     assert on.chosen == "polished initial" and pose_errors(prism, on.pose, T_gt)["rot_deg"] < 2.0
     assert off.chosen in ("network", "polished") and pose_errors(prism, off.pose, T_gt)["rot_deg"] > 80.0
     assert on.score >= off.score - 0.03  # (within the margin of the turned pose)
+
+
+def test_polish_tolerance_lets_the_polish_replace_the_network_pose(frame):
+    """With polish_tolerance 1 a successful polish of the network pose always replaces it (the
+    network pose never comes back as such), and the result is still scored and finite; with 0 the
+    polish has to score higher than the network pose to be kept."""
+    from scflow2.geometry import perturb_pose
+
+    d = scflow2.default_model_dir()
+    always = PoseRefiner.from_onnx(d, config=RefinerConfig(polish_tolerance=1.0, register=RegisterConfig(enabled=False)))
+    strict = PoseRefiner.from_onnx(d, config=RefinerConfig(polish_tolerance=0.0, register=RegisterConfig(enabled=False)))
+    for seed in range(4):
+        T0 = perturb_pose(frame.T_init, 15.0, 0.015, np.random.default_rng(seed))
+        a = always.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0)
+        b = strict.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0)
+        assert a.chosen != "network" and np.all(np.isfinite(a.pose)) and 0.0 <= a.score <= 1.0
+        if b.chosen == "polished":  # it scored higher than the network pose: kept either way
+            assert a.chosen == "polished" and a.score == pytest.approx(b.score)

@@ -87,6 +87,14 @@ class RefinerConfig:
     # idle). Gating it on the initial pose's score (>= 0.3 / 0.5) or on the best candidate's lead
     # over it (<= 0.1 / 0.2 / 0.35) lost the seed-0 L10 gain.
     polish_initial: bool = False
+    # a refined candidate's (network, hypothesis) depth polish replaces it even when it scores up
+    # to this much lower: the polish is the finer of the two, and score differences this small are
+    # noise. 0.01 after the real LM-O frame's holepuncher (the step-21000 network pose scored 0.564
+    # at 8.9 mm ADD, its polish 0.558 at 5.0 mm, the depth floor 5.2 mm), so that frame no longer
+    # tests this setting blind; on synthetic frames (`benchmarks/refiner_variants.py`, 64 per level,
+    # L3-L50) 0 / 0.01 / 0.03 were alike: seed 0 AR L30 89.6 / 89.8 / 89.8, held-out seed 1 L5 98.8 /
+    # 98.9 / 98.8, L10 96.4 / 96.5 / 96.6, L30 85.6 / 85.8 / 85.8, other levels and degraded shares equal
+    polish_tolerance: float = 0.01
     # ... only when the best candidate moved some point of the object's box further than this x
     # the diameter from the initial pose (closer, its own polish stands for both)
     polish_initial_min_move: float = 0.05
@@ -97,8 +105,8 @@ class RefinerConfig:
     # own calibrated value (manifest "calibration": {"guard_min_confidence": ...}, written by
     # `python benchmarks/confidence_study.py MODEL N --write T` from 240 noise-sweep cases, L5-L50,
     # network only); no confidence check for a model without one. For the bundled model: 0.010
-    # (AUC 0.87 for "made the pose worse"; fires on 7.9 %, of which 9 of 19 made the pose worse and
-    # none refined to ADD < 0.1 d).
+    # (step 21000: AUC 0.87 for "made the pose worse"; fires on 6.7 %, of which 10 of 16 made the
+    # pose worse and 1 refined to ADD < 0.1 d).
     guard_min_confidence: float | None = None
     # a network pose the guard rejected for low confidence or a large rotation goes on as a
     # candidate after all (status OK; selection, polish and rescue as usual) when the observed
@@ -121,6 +129,8 @@ class RefinerConfig:
             raise InputError(f"RefinerConfig.iterations must be None or an int in [0, {MAX_ITERATIONS}], got {self.iterations!r}.")
         if self.guard_max_shift_diameters <= 0 or self.guard_max_rotation_deg <= 0:
             raise InputError("RefinerConfig guard thresholds must be positive.")
+        if not 0.0 <= self.polish_tolerance <= 1.0:
+            raise InputError(f"RefinerConfig.polish_tolerance must be in [0, 1] (score units), got {self.polish_tolerance}.")
         if not self.polish_initial_min_move >= 0.0:
             raise InputError(f"RefinerConfig.polish_initial_min_move must be >= 0 (diameters), got {self.polish_initial_min_move}.")
         if not 0.0 <= self.select_margin < 1.0:
@@ -317,10 +327,12 @@ class PoseRefiner:
                 names, cands, renders = names + [name], cands + [T], renders + [render_strided(mesh, p.K_crop, T, shape, s)]
         scores = [pose_score(mesh, p.K_crop, T, p.depth_crop, stride=s, ren=r).score for T, r in zip(cands, renders)]
 
-        def add(name: str, T: np.ndarray, base: int) -> None:
+        def add(name: str, T: np.ndarray, base: int, tolerance: float = 0.0) -> None:
             ren = render_strided(mesh, p.K_crop, T, shape, s)
             sc = pose_score(mesh, p.K_crop, T, p.depth_crop, stride=s, ren=ren).score
-            if sc > scores[base]:
+            if sc > scores[base] - tolerance:
+                if sc <= scores[base]:
+                    scores[base] = -np.inf  # replaced by its refinement (within the tolerance)
                 names.append(name)
                 cands.append(T)
                 renders.append(ren)
@@ -333,7 +345,8 @@ class PoseRefiner:
         for b in starts:  # the best candidate's polish, and the initial pose's own
             pol = polish_pose(mesh, p.K_crop, cands[b], p.depth_crop, cfg, ren=renders[b] if cfg.render_stride == s else None)
             if pol.status is PolishStatus.OK:
-                add("polished" if b == starts[0] else "polished initial", pol.pose, b)
+                add("polished" if b == starts[0] else "polished initial", pol.pose, b,
+                    self.config.polish_tolerance if b else 0.0)
         t2 = time.perf_counter()
         j, reg_cfg = int(np.argmax(scores)), self.config.register
         if reg_cfg.enabled and scores[j] < reg_cfg.rescue_below:
