@@ -75,6 +75,14 @@ class RefinerConfig:
     # sweep frames, 40 per level, L3-L50): degraded L40 2 -> 1, L50 2 -> 1 of 40, successes unchanged
     # (0.2-0.4 alike; 0.5 loses successes at L20-L50)
     min_score: float = 0.3
+    # a refined candidate's (network, hypothesis) depth polish replaces it even when it scores up
+    # to this much lower: the polish is the finer of the two, and score differences this small are
+    # noise. 0.01 after the real LM-O frame's holepuncher (the step-21000 network pose scored 0.564
+    # at 8.9 mm ADD, its polish 0.558 at 5.0 mm, the depth floor 5.2 mm), so that frame no longer
+    # tests this setting blind; on synthetic frames (`benchmarks/refiner_variants.py`, 64 per level,
+    # L3-L50) 0 / 0.01 / 0.03 were alike: seed 0 AR L30 89.6 / 89.8 / 89.8, held-out seed 1 L5 98.8 /
+    # 98.9 / 98.8, L10 96.4 / 96.5 / 96.6, L30 85.6 / 85.8 / 85.8, other levels and degraded shares equal
+    polish_tolerance: float = 0.01
     # also polish the initial pose when another candidate scored best, and hold the others to
     # the margin against the better of the two, so that a small input error is not traded for a
     # pose that merely scores alike (a depth-ambiguous turn, say; test_refiner_api). Off by
@@ -87,14 +95,6 @@ class RefinerConfig:
     # idle). Gating it on the initial pose's score (>= 0.3 / 0.5) or on the best candidate's lead
     # over it (<= 0.1 / 0.2 / 0.35) lost the seed-0 L10 gain.
     polish_initial: bool = False
-    # a refined candidate's (network, hypothesis) depth polish replaces it even when it scores up
-    # to this much lower: the polish is the finer of the two, and score differences this small are
-    # noise. 0.01 after the real LM-O frame's holepuncher (the step-21000 network pose scored 0.564
-    # at 8.9 mm ADD, its polish 0.558 at 5.0 mm, the depth floor 5.2 mm), so that frame no longer
-    # tests this setting blind; on synthetic frames (`benchmarks/refiner_variants.py`, 64 per level,
-    # L3-L50) 0 / 0.01 / 0.03 were alike: seed 0 AR L30 89.6 / 89.8 / 89.8, held-out seed 1 L5 98.8 /
-    # 98.9 / 98.8, L10 96.4 / 96.5 / 96.6, L30 85.6 / 85.8 / 85.8, other levels and degraded shares equal
-    polish_tolerance: float = 0.01
     # ... only when the best candidate moved some point of the object's box further than this x
     # the diameter from the initial pose (closer, its own polish stands for both)
     polish_initial_min_move: float = 0.05
@@ -308,7 +308,8 @@ class PoseRefiner:
         network's pose, or the rescue's results) against the observed depth in p's crop, polish
         the best; if the best score is still below config.register.rescue_below, register the
         best pose by nearest-neighbour ICP (register.py); return the best-scoring candidate
-        (ties keep the earlier one, so the initial pose wins a tie; a candidate that beats the
+        (a refined candidate's polish replaces it when within config.polish_tolerance below it;
+        ties keep the earlier one, so the initial pose wins a tie; a candidate that beats the
         initial pose by less than config.select_margin, or scores below config.min_score, does
         not replace it). Renders are
         shared: the initial pose's score reads the crop render made before the loop, the
