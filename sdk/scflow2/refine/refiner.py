@@ -27,7 +27,7 @@ from .hypotheses import HypothesisConfig, rotated_starts
 from .induced_flow import pose_induced_flow, reference_projection
 from .inputs import crop_inputs, grid_depth_from_crop
 from .manifest import load_manifest
-from .polish import PolishConfig, PolishStatus, polish_pose
+from .polish import PolishConfig, PolishStatus, _moved, polish_pose
 from .register import RegisterConfig, register_pose
 from .pose_update import POSE_UPDATE_MODES, compose_pose, relative_field
 from .score import pose_score
@@ -342,7 +342,7 @@ class PoseRefiner:
         j = int(np.argmax(scores))
         t1 = time.perf_counter()
         cfg = self.config.polish
-        starts = [j] + ([0] if j and self._polish_initial_too(mesh, P0, cands[j]) else [])
+        starts = [j] + ([0] if j and self._polish_initial_too(mesh, p.K_crop, P0, cands[j]) else [])
         for b in starts:  # the best candidate's polish, and the initial pose's own
             pol = polish_pose(mesh, p.K_crop, cands[b], p.depth_crop, cfg, ren=renders[b] if cfg.render_stride == s else None)
             if pol.status is PolishStatus.OK:
@@ -364,16 +364,12 @@ class PoseRefiner:
         return cands[j].copy(), float(scores[j]), names[j], {
             "score_ms": (t1 - t0) * 1e3, "polish_ms": (t2 - t1) * 1e3, "register_ms": (t3 - t2) * 1e3}
 
-    def _polish_initial_too(self, mesh: PreparedMesh, P0: np.ndarray, T: np.ndarray) -> bool:
+    def _polish_initial_too(self, mesh: PreparedMesh, K_crop: np.ndarray, P0: np.ndarray, T: np.ndarray) -> bool:
         """Whether to polish the initial pose as well when candidate T scored best: when T moved
         some point of the object's box further than config.polish_initial_min_move x the diameter
         from P0 (the box corners bound the move of every point of the object)."""
         cfg = self.config
-        if not cfg.polish_initial:
-            return False
-        c = mesh.bbox_corners
-        move = np.linalg.norm(c @ (T[:3, :3] - P0[:3, :3]).T + (T[:3, 3] - P0[:3, 3]), axis=1).max()
-        return bool(move > cfg.polish_initial_min_move * mesh.diameter)
+        return cfg.polish_initial and _moved(mesh, K_crop, P0, T)[0] > cfg.polish_initial_min_move * mesh.diameter
 
     _guard_reason = "the refined pose was implausible (moved or rotated too far, or low network confidence); initial pose kept"
 
