@@ -81,11 +81,12 @@ class Frame:
 
 
 def make_frame(m: PreparedMesh, rng: np.random.Generator, noise_m: float = 0.0, occlude: float = 0.0,
-               z: float = 0.6) -> Frame:
-    """GT pose at ~z m, background plane 12 cm behind the object centre, optional occluder
+               z: float = 0.6, background: bool = True) -> Frame:
+    """GT pose at ~z m, background plane 12 cm behind the object centre (background=False: no
+    depth around the object, as against a dark or out-of-range background), optional occluder
     covering about `occlude` of the object's pixels (from the left), Gaussian depth noise."""
     T_gt = make_pose(random_rotation(rng), [rng.uniform(-0.05, 0.05), rng.uniform(-0.04, 0.04), z])
-    items = [(m, T_gt), (_PLANE, make_pose(np.eye(3), [T_gt[0, 3], T_gt[1, 3], z + 0.12]))]
+    items = [(m, T_gt)] + ([(_PLANE, make_pose(np.eye(3), [T_gt[0, 3], T_gt[1, 3], z + 0.12]))] if background else [])
     frac = 0.0
     if occlude > 0:
         alone = render_scene(items[:1], K_VGA, SIZE)
@@ -250,21 +251,22 @@ def test_polish_bounded_time():
 # -- score ---------------------------------------------------------------------------------
 
 def ranking_cases(n_per_shape: int, seed: int, noise_m: float = 0.001, occlude_every: int = 3,
-                  angle_deg: float = 5.0, shift_m: float = 0.005):
+                  angle_deg: float = 5.0, shift_m: float = 0.005, background: bool = True):
     """(mesh, T_gt, T_perturbed, K_crop, depth_crop) with the crop from the perturbed pose."""
     rng = np.random.default_rng(seed)
     for name in ("box_bump", "bumpy", "l_shape"):
         for i in range(n_per_shape):
-            fr = make_frame(mesh(name), rng, noise_m=noise_m,
+            fr = make_frame(mesh(name), rng, noise_m=noise_m, background=background,
                             occlude=0.3 if occlude_every and i % occlude_every == occlude_every - 1 else 0.0)
             Tp = perturb_pose(fr.T_gt, angle_deg, shift_m, rng)
             K_crop, depth_crop = crop_for(fr, Tp)
             yield fr.mesh, fr.T_gt, Tp, K_crop, depth_crop
 
 
-def test_score_ranks_ground_truth_above_perturbed():
+@pytest.mark.parametrize("background", [True, False], ids=["plane", "no-depth-background"])
+def test_score_ranks_ground_truth_above_perturbed(background):
     wins, n = 0, 0
-    for m, T_gt, Tp, K_crop, depth_crop in ranking_cases(20, seed=21):
+    for m, T_gt, Tp, K_crop, depth_crop in ranking_cases(20, seed=21, background=background):
         s_gt = pose_score(m, K_crop, T_gt, depth_crop)
         s_p = pose_score(m, K_crop, Tp, depth_crop)
         assert 0.0 <= s_p.score <= 1.0 and 0.0 <= s_gt.score <= 1.0
@@ -301,6 +303,22 @@ def test_score_edge_cases():
     with_mask = pose_score(m, K_crop, fr.T_gt, depth_crop, obs_mask=true_mask)
     assert with_mask.mask_agreement > 0.95 and with_mask.score > 0.9
     assert pose_score(m, K_crop, fr.T_gt, depth_crop, obs_mask=np.zeros_like(true_mask)).score == 0.0
+
+
+def test_score_edge_term_without_background_depth():
+    """No depth around the object (dark or out-of-range background): the few ring pixels with
+    depth are the object's own edge pixels; they must not zero the edge term at the true pose,
+    and a pose pulled 2 cm towards the camera (a larger silhouette that covers every object
+    pixel) must not win."""
+    m = mesh("box_bump")
+    for seed in range(4):
+        fr = make_frame(m, np.random.default_rng(40 + seed), noise_m=0.001, background=False)
+        K_crop, depth_crop = crop_for(fr, fr.T_gt)
+        gt = pose_score(m, K_crop, fr.T_gt, depth_crop)
+        assert gt.edge_agreement > 0.9 and gt.score > 0.85
+        T_near = fr.T_gt.copy()
+        T_near[:3, 3] *= 1 - 0.02 / T_near[2, 3]
+        assert pose_score(m, K_crop, T_near, depth_crop).score < gt.score
 
 
 def test_polish_then_score_never_worse():

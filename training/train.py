@@ -77,7 +77,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--warmup", type=int, default=500)
-    p.add_argument("--iters", type=int, default=4, help="refinement iterations in training (and the test default)")
+    p.add_argument("--iters", type=int, default=None,
+                   help="refinement iterations in training and the test default (4 for a new run; "
+                        "given with --init or a resumed run, it replaces the checkpoint's count)")
     p.add_argument("--pose-update", choices=[m.value for m in PoseUpdateMode], default=PoseUpdateMode.GAUSS_NEWTON.value)
     p.add_argument("--no-shape-constraint", action="store_true")
     p.add_argument("--no-scene-flow", action="store_true")
@@ -97,7 +99,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 def model_config(args) -> ModelConfig:
     return ModelConfig(
         pose_update=PoseUpdateMode(args.pose_update), shape_constraint=not args.no_shape_constraint,
-        scene_flow=not args.no_scene_flow, train_iters=args.iters, test_iters=args.iters,
+        scene_flow=not args.no_scene_flow, train_iters=args.iters or 4, test_iters=args.iters or 4,
         depth_residual=DepthResidual.OFFICIAL_INVERSE if args.official_depth_residual else DepthResidual.METRIC,
     )
 
@@ -154,6 +156,8 @@ def main(argv=None) -> None:
     ckpt = torch.load(last if last.exists() else args.init, map_location="cpu", weights_only=False) \
         if (last.exists() or args.init) else None
     cfg = ModelConfig.from_dict(ckpt["config"]) if ckpt else model_config(args)
+    if ckpt and args.iters:  # iterations are not parameters: a trained model can go on with more
+        cfg = replace(cfg, train_iters=args.iters, test_iters=args.iters)
     torch.manual_seed(args.seed)
     model = SCFlow2Lite(cfg).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=1e-4)
@@ -195,6 +199,7 @@ def main(argv=None) -> None:
             loss, logs = sequence_loss(out, batch, cfg.stride)
             opt.zero_grad(set_to_none=True)
             loss.backward()
+            loss = loss.detach()
             gnorm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0))
             if not (math.isfinite(float(loss)) and math.isfinite(gnorm)):  # same decision on every DDP rank
                 tqdm.write(f"non-finite loss or gradient at step {step}; skipping the update")

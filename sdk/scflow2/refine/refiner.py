@@ -77,12 +77,16 @@ class RefinerConfig:
     min_score: float = 0.3
     # a refined candidate's (network, hypothesis) depth polish replaces it even when it scores up
     # to this much lower: the polish is the finer of the two, and score differences this small are
-    # noise. 0.01 after the real LM-O frame's holepuncher (the step-21000 network pose scored 0.564
-    # at 8.9 mm ADD, its polish 0.558 at 5.0 mm, the depth floor 5.2 mm), so that frame no longer
-    # tests this setting blind; on synthetic frames (`benchmarks/refiner_variants.py`, 64 per level,
-    # L3-L50) 0 / 0.01 / 0.03 were alike: seed 0 AR L30 89.6 / 89.8 / 89.8, held-out seed 1 L5 98.8 /
-    # 98.9 / 98.8, L10 96.4 / 96.5 / 96.6, L30 85.6 / 85.8 / 85.8, other levels and degraded shares equal
-    polish_tolerance: float = 0.01
+    # noise. Set after the real LM-O frame's holepuncher, so that frame no longer tests it blind:
+    # 0.01 first (network pose 0.564 at 8.9 mm ADD, its polish 0.558 at 5.0 mm, depth floor 5.2 mm);
+    # 0.02 since the score's edge term counts every ring pixel (score.py): the network pose then
+    # scored 0.567, its polish 0.556 when the frame's 9 objects are refined together (refine_many's
+    # batched network pose differs by ~1e-5 from refine's, and the polish by 0.0025 in score), so
+    # 0.01 lost it again (LM-O AR 68.0; 0.015 / 0.02 / 0.03: 69.5). On synthetic frames
+    # (`benchmarks/refiner_variants.py`, 64 per level) 0 / 0.01 / 0.02 / 0.03 were alike: seed 0
+    # AR L3 / L10 / L30 / L50 99.7 / 98.2 / 91.3 / 55.0 for 0.01-0.03 and equal degraded shares
+    # (earlier: seed 0 L30 89.6 / 89.8 / - / 89.8 for 0 / 0.01 / 0.03; held-out seed 1 within 0.2)
+    polish_tolerance: float = 0.02
     # also polish the initial pose when another candidate scored best, and hold the others to
     # the margin against the better of the two, so that a small input error is not traded for a
     # pose that merely scores alike (a depth-ambiguous turn, say; test_refiner_api). Off by

@@ -16,10 +16,12 @@ every rendered pixel i with valid observed depth z_o (> 0), d_i = z_o - z_model:
                              cannot score well
     depth_agreement = sum_agree s_i / (N_agree + N_behind + OCCLUDED_WEIGHT N_front)
 Edge term (depth only, no mask needed): the ring of pixels within EDGE_RING_PX (render
-pixels) outside the rendered silhouette, with valid depth; a ring pixel whose observed depth
-is within tol of the nearest rendered depth (max over the ring kernel) is object surface the
-pose does not cover. edge_agreement = 1 - (such pixels) / (ring pixels with depth), 1 when
-the ring has no depth.
+pixels) outside the rendered silhouette; a ring pixel whose observed depth is valid and within
+tol of the nearest rendered depth (max over the ring kernel) is object surface the pose does
+not cover. edge_agreement = 1 - (such pixels) / (all ring pixels), 1 when the ring has no
+depth. (Dividing by the ring pixels *with depth* instead made the term 0 at the true pose of
+an object seen against missing depth (no background, dark or out of range): its few ring
+pixels with depth are all mixed object-edge pixels, and a too-large pose scored higher.)
 Mask term (only when obs_mask, an (S, S) bool observed object mask, is given):
 mask_agreement = IoU(rendered mask, obs_mask) on the subsampled grid.
     s_d   = depth_agreement * (1 - EDGE_WEIGHT * (1 - edge_agreement)),  EDGE_WEIGHT = 0.5
@@ -118,11 +120,12 @@ def pose_score(
     edge = 1.0
     if m.any():
         k = np.ones((2 * EDGE_RING_PX + 1, 2 * EDGE_RING_PX + 1), np.uint8)
-        ring = cv2.dilate(m.astype(np.uint8), k).astype(bool) & ~m & (depth > 0)
-        if ring.any():
-            z_near = cv2.dilate(z_m.astype(np.float32), k).astype(np.float64)[ring]
-            covered = np.abs(depth[ring] - z_near) <= tol
-            edge = 1.0 - float(covered.mean())
+        ring = cv2.dilate(m.astype(np.uint8), k).astype(bool) & ~m
+        seen = ring & (depth > 0)
+        if seen.any():
+            z_near = cv2.dilate(z_m.astype(np.float32), k).astype(np.float64)[seen]
+            uncovered = np.abs(depth[seen] - z_near) <= tol
+            edge = 1.0 - float(uncovered.sum()) / float(ring.sum())
     score = depth_agreement * (1.0 - EDGE_WEIGHT * (1.0 - edge))
     mask_agreement = None
     if mask_obs is not None:

@@ -1,0 +1,57 @@
+"""The training command (training/train.py) end to end on a tiny zoo: checkpoints, validation
+files, exact resume, and changing the iteration count of a trained model.
+
+All steps stay inside the warm-up (--warmup 4), where the learning rate does not depend on
+--steps, so a run stopped at step 2 and resumed to step 4 must equal one run to step 4.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from scflow2_training.train import main  # noqa: E402
+
+
+def _args(run: Path, steps: int, *extra: str) -> list[str]:
+    return ["--run", str(run), "--steps", str(steps), "--warmup", "4", "--batch", "2", "--workers", "0",
+            "--zoo", "12", "--registry-cache", str(run / "no-registry"), "--val-every", "2", "--val-samples", "2",
+            "--threads", "1", *extra]
+
+
+def _weights(path: Path) -> dict:
+    return torch.load(path, map_location="cpu", weights_only=False)
+
+
+def test_resume_is_exact_and_iterations_can_change(tmp_path):
+    straight, split = tmp_path / "straight", tmp_path / "split"
+    main(_args(straight, 4))
+    main(_args(split, 2))
+    assert _weights(split / "last.pt")["step"] == 2
+    main(_args(split, 4))  # resumes from split/last.pt
+
+    a, b = _weights(straight / "last.pt"), _weights(split / "last.pt")
+    assert a["step"] == b["step"] == 4
+    for k, v in a["model"].items():
+        assert torch.equal(v, b["model"][k]), f"{k} differs after resume"
+    assert a["opt"]["state"].keys() == b["opt"]["state"].keys()
+    # the files a run leaves: metrics log with training and validation rows, curves, best / per-validation weights
+    rows = [json.loads(line) for line in (split / "metrics.jsonl").read_text().splitlines()]
+    vals = [r for r in rows if r["kind"] == "val"]
+    assert [r["step"] for r in vals] == [2, 4] and all(r["add_mm"] > 0 for r in vals)
+    assert (split / "curves.png").stat().st_size > 0 and (split / "best.pt").exists()
+    assert (split / "weights_000002.pt").exists() and (split / "weights_000004.pt").exists()
+    assert a["config"]["train_iters"] == 4
+
+    # --iters given on a resumed run replaces the checkpoint's count (weights are not touched by it)
+    main(_args(split, 5, "--iters", "2"))
+    c = _weights(split / "last.pt")
+    assert c["step"] == 5 and c["config"]["train_iters"] == c["config"]["test_iters"] == 2
+    # and --init starts a new run from a checkpoint
+    main(_args(tmp_path / "from_init", 5, "--init", str(straight / "last.pt")))
+    d = _weights(tmp_path / "from_init" / "last.pt")
+    assert d["step"] == 5 and d["config"]["train_iters"] == 4
