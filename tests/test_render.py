@@ -151,6 +151,10 @@ def test_mesh_path_in_mm(tmp_path):
         (np.diag([500.0, 500, 1]), np.full((4, 4), np.nan), (10, 10), "NaN"),
         (np.diag([500.0, 500, 1]), np.eye(3), (10, 10), r"\(4, 4\)"),
         (np.diag([500.0, 500, 1]), np.eye(4), (0, 10), "positive"),
+        (np.diag([500.0, 500, 1]), np.diag([1.0, 1, -1, 1]), (10, 10), r"det\(R\) = -1"),
+        (np.diag([500.0, 500, 1]), np.diag([1.0, 1, 1, 2]), (10, 10), "last row"),
+        (np.diag([500.0, 500, 2]), np.eye(4), (10, 10), "no skew"),
+        (np.array([[500.0, 3, 5], [0, 500, 5], [0, 0, 1]]), np.eye(4), (10, 10), "no skew"),
     ],
 )
 def test_bad_render_arguments_raise(box_mesh, K, T, size, match):

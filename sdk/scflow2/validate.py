@@ -29,7 +29,7 @@ def check_K(K, name: str = "K") -> np.ndarray:
             f"{name} has non-positive focal length (fx={K[0, 0]:g}, fy={K[1, 1]:g}); "
             "pass the OpenCV pinhole matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0."
         )
-    if not np.allclose(K[2], [0, 0, 1]) or abs(K[1, 0]) > 1e-9 or abs(K[0, 1]) > 1e-9:
+    if abs(K[2, 0]) > 1e-8 or abs(K[2, 1]) > 1e-8 or abs(K[2, 2] - 1) > 1e-5 or abs(K[1, 0]) > 1e-9 or abs(K[0, 1]) > 1e-9:
         raise InputError(f"{name} must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (no skew), got {K.tolist()}.")
     return K
 
@@ -46,13 +46,15 @@ def check_pose(T, name: str = "pose") -> np.ndarray:
         raise InputError(f"{name} contains NaN or inf; pass a finite rigid transform.")
     R = T[:3, :3]
     err = np.abs(R.T @ R - np.eye(3)).max()
-    if err > ROTATION_TOL or abs(np.linalg.det(R) - 1) > ROTATION_TOL:
+    (a, b, c), (d, e, f), (g, h, i) = R.tolist()
+    det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+    if err > ROTATION_TOL or abs(det - 1) > ROTATION_TOL:
         raise InputError(
             f"{name} is not rigid: R^T R deviates from I by {err:.2e}, det(R) = "
-            f"{np.linalg.det(R):.6f} (need orthonormal R with det +1 within {ROTATION_TOL:g}); "
+            f"{det:.6f} (need orthonormal R with det +1 within {ROTATION_TOL:g}); "
             "re-orthonormalise it (e.g. with an SVD) before calling."
         )
-    if not np.allclose(T[3], [0, 0, 0, 1]):
+    if np.abs(T[3] - (0.0, 0.0, 0.0, 1.0)).max() > 1e-5:
         raise InputError(f"{name} must have last row [0, 0, 0, 1], got {T[3].tolist()}.")
     return T
 
