@@ -78,7 +78,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--warmup", type=int, default=500)
     p.add_argument("--iters", type=int, default=None,
-                   help="refinement iterations in training and the test default (4 for a new run; "
+                   help="refinement iterations in training and the test default (ModelConfig's 4 for a new run; "
                         "given with --init or a resumed run, it replaces the checkpoint's count)")
     p.add_argument("--pose-update", choices=[m.value for m in PoseUpdateMode], default=PoseUpdateMode.GAUSS_NEWTON.value)
     p.add_argument("--no-shape-constraint", action="store_true")
@@ -96,10 +96,15 @@ def parse_args(argv=None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
+def _iteration_counts(args) -> dict:
+    """--iters as ModelConfig fields ({} when not given: the config's own / the checkpoint's)."""
+    return {"train_iters": args.iters, "test_iters": args.iters} if args.iters else {}
+
+
 def model_config(args) -> ModelConfig:
     return ModelConfig(
         pose_update=PoseUpdateMode(args.pose_update), shape_constraint=not args.no_shape_constraint,
-        scene_flow=not args.no_scene_flow, train_iters=args.iters or 4, test_iters=args.iters or 4,
+        scene_flow=not args.no_scene_flow, **_iteration_counts(args),
         depth_residual=DepthResidual.OFFICIAL_INVERSE if args.official_depth_residual else DepthResidual.METRIC,
     )
 
@@ -155,9 +160,8 @@ def main(argv=None) -> None:
     last = args.run / "last.pt"
     ckpt = torch.load(last if last.exists() else args.init, map_location="cpu", weights_only=False) \
         if (last.exists() or args.init) else None
-    cfg = ModelConfig.from_dict(ckpt["config"]) if ckpt else model_config(args)
-    if ckpt and args.iters:  # iterations are not parameters: a trained model can go on with more
-        cfg = replace(cfg, train_iters=args.iters, test_iters=args.iters)
+    # iterations are not parameters: a trained model can go on with another count (--iters)
+    cfg = replace(ModelConfig.from_dict(ckpt["config"]), **_iteration_counts(args)) if ckpt else model_config(args)
     torch.manual_seed(args.seed)
     model = SCFlow2Lite(cfg).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=1e-4)
