@@ -36,6 +36,15 @@ def test_exp_log_small_and_near_pi(rng, angle):
     np.testing.assert_allclose(np.linalg.norm(so3_log(R), axis=1), angle, atol=1e-8)
 
 
+@pytest.mark.parametrize("scale", [0.0, 1e-9, 5e-5, 2e-4, 0.1, 1.0, 3.0])
+def test_exp_of_one_twist_equals_the_batched_path(rng, scale):
+    """se3_exp's scalar fast path for a (6,) twist (both Taylor branches) against the batch."""
+    xi = random_twists(rng, 50) * scale
+    one = np.stack([se3_exp(x) for x in xi])
+    np.testing.assert_allclose(one, se3_exp(xi), rtol=0, atol=1e-14)
+    assert se3_exp(list(xi[0])).shape == (4, 4)
+
+
 def test_inverse_and_compose(rng):
     T = se3_exp(random_twists(rng, 200))
     np.testing.assert_allclose(T @ se3_inverse(T), np.broadcast_to(np.eye(4), T.shape), atol=1e-12)

@@ -19,6 +19,8 @@ All functions accept batches: leading dimensions broadcast as in numpy.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 POSE_UPDATE_F = 10.0  # fixed translation normaliser of the pose update (official: 10)
@@ -94,6 +96,8 @@ def so3_log(R: np.ndarray) -> np.ndarray:
 def se3_exp(xi: np.ndarray) -> np.ndarray:
     """xi: (..., 6) twist [v, w] -> (..., 4, 4) pose."""
     xi = np.asarray(xi, dtype=np.float64)
+    if xi.shape == (6,):
+        return _se3_exp_one(xi)
     v, w = xi[..., :3], xi[..., 3:]
     theta = np.linalg.norm(w, axis=-1)
     a, b, c = _so3_coeffs(theta)
@@ -106,6 +110,25 @@ def se3_exp(xi: np.ndarray) -> np.ndarray:
     T[..., :3, :3] = R
     T[..., :3, 3] = (V @ v[..., None])[..., 0]
     T[..., 3, 3] = 1.0
+    return T
+
+
+def _se3_exp_one(xi: np.ndarray) -> np.ndarray:
+    """se3_exp of one (6,) twist in scalar arithmetic: the same formulas (and Taylor branch) as
+    the batched path at a tenth of its per-call overhead (the polish and the refine loop call it
+    once a step)."""
+    v0, v1, v2, w0, w1, w2 = (float(x) for x in xi)
+    theta = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+    t2 = theta * theta
+    if theta < 1e-4:
+        a, b, c = 1 - t2 / 6 + t2 * t2 / 120, 0.5 - t2 / 24 + t2 * t2 / 720, 1 / 6 - t2 / 120 + t2 * t2 / 5040
+    else:
+        a, b, c = math.sin(theta) / theta, (1 - math.cos(theta)) / t2, (theta - math.sin(theta)) / (t2 * theta)
+    W = np.array([[0.0, -w2, w1], [w2, 0.0, -w0], [-w1, w0, 0.0]])
+    W2 = W @ W
+    T = np.eye(4)
+    T[:3, :3] += a * W + b * W2
+    T[:3, 3] = (np.eye(3) + b * W + c * W2) @ np.array([v0, v1, v2])
     return T
 
 
