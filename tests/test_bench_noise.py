@@ -50,6 +50,9 @@ def test_quick_sweep_writes_all_outputs(quick_run):
     md = (out / "noise_sweep.md").read_text()
     assert "Command: `python -m scflow2_training.bench_noise --quick" in md and "peak memory" in md
     assert "| scflow2 |" in md and "paper Initialization" in md
+    meta = data["meta"]
+    assert meta["symmetries"].startswith("found") and 0 <= meta["symmetric_instances"] <= bn.QUICK_N
+    assert f"{meta['symmetric_instances']} of {bn.QUICK_N} instances are symmetric" in md
     for L in bn.QUICK_LEVELS:
         a = data["aggregates"]["scflow2"][str(L)]
         assert 0.0 <= a["ar"] <= 1.0 and a["median_time_ms"] > 0 and a["failures"] == 0

@@ -17,8 +17,9 @@ noise) is used for instance i at every level, so the levels are paired.
 
 Metrics (sdk/scflow2/metrics.py): VSD (renders at the estimate and GT with our ray caster
 through integer pixel centres, full image size; test depth = the frame's noisy sensor depth;
-delta 15 mm; tau 0.05..0.5 d), MSSD, MSPD (identity symmetry only: procedural / registry / user
-meshes carry no symmetry annotation), ADD(-S) < 0.1 d, rotation / translation error and the
+delta 15 mm; tau 0.05..0.5 d), MSSD, MSPD (over each mesh's symmetries: procedural / registry / user
+meshes carry no symmetry annotation, so `symmetry.py` finds them by aligning the mesh with itself;
+`--no-symmetries`: identity only), ADD(-S) < 0.1 d, rotation / translation error and the
 wall time of each method call. BOP AR = (AR_VSD + AR_MSSD + AR_MSPD) / 3, pooled per level.
 
 Methods are pluggable: a dict name -> callable(frame, T_init) returning a (4, 4) pose, or a

@@ -17,13 +17,14 @@ import numpy as np
 
 from scflow2.bop import BopEstimate, read_results_csv, write_results_csv
 from scflow2.geometry.se3 import perturb_pose
-from scflow2.metrics import sample_model_points
+from scflow2.metrics import sample_model_points, symmetry_transforms
 from scflow2.render import PreparedMesh, render
 
 from ..appearance import random_appearance
 from ..sample import SampleConfig, random_camera_and_pose
 from ..scene import object_hole_box, object_pixels, render_observation
 from .protocol import FRAME_SEED_TAG, FULL_SIZE, MIN_VISIB_FRACT, N_MODEL_POINTS
+from .symmetry import find_symmetries
 
 
 # ---------------------------------------------------------------- meshes
@@ -40,6 +41,7 @@ class MeshSource:
     build: Callable[[], PreparedMesh]
     _mesh: PreparedMesh | None = field(default=None, repr=False)
     _points: np.ndarray | None = field(default=None, repr=False)
+    _symmetries: np.ndarray | None = field(default=None, repr=False)
 
     @property
     def mesh(self) -> PreparedMesh:
@@ -53,6 +55,16 @@ class MeshSource:
         if self._points is None:
             self._points = sample_model_points(self.mesh.trimesh, N_MODEL_POINTS, seed=0)
         return self._points
+
+    @property
+    def symmetries(self) -> np.ndarray:
+        """(M, 4, 4) symmetry set for MSSD / MSPD / ADD-S, identity first: found by aligning the
+        mesh with itself (`symmetry.find_symmetries`, ~1-3 s a mesh, once), as BOP's models_info
+        would declare them."""
+        if self._symmetries is None:
+            discrete, continuous = find_symmetries(self.mesh.trimesh, self.mesh.diameter)
+            self._symmetries = symmetry_transforms(discrete, continuous)
+        return self._symmetries
 
 
 def zoo_sources(n_procedural: int = 2000, zoo_seed: int = 0, registry_cache: Path | None = Path("cache/meshes")) -> list[MeshSource]:
@@ -83,7 +95,7 @@ class Frame:
 
     rgb: (H, W, 3) uint8; depth: (H, W) float32 sensor Z metres (0 = none); K: (3, 3);
     T_gt: (4, 4) metres; points: (N, 3) uniform surface samples (object frame, metres);
-    symmetries: (M, 4, 4) (identity only here); visib_fract: visible / unoccluded pixels."""
+    symmetries: (M, 4, 4) symmetry set, identity first (make_frame); visib_fract: visible / unoccluded pixels."""
 
     index: int
     name: str
@@ -116,11 +128,13 @@ class Frame:
 
 
 def make_frame(rng: np.random.Generator, sources: Sequence[MeshSource], index: int,
-               cfg: SampleConfig = SampleConfig(), size: tuple[int, int] = FULL_SIZE) -> Frame:
+               cfg: SampleConfig = SampleConfig(), size: tuple[int, int] = FULL_SIZE, symmetries: bool = True) -> Frame:
     """A full frame of a mesh drawn from `sources` at a random camera (f 500-650 px) and GT pose
     (z 0.35-1.1 m), with a distractor (another source, 40 %), rendered by the training scene
     generator at (H, W) `size`, depth holes sized by the object (`scene.object_hole_box`). Redrawn (up to 8 times) while
-    less than 10 % of the object is visible or it covers fewer than 100 pixels."""
+    less than 10 % of the object is visible or it covers fewer than 100 pixels. symmetries: the
+    frame's symmetry set is the mesh's (MeshSource.symmetries: shape only, as the refiner is not
+    given the frame's random texture), else the identity alone."""
     src = sources[int(rng.integers(len(sources)))]
     j = int(rng.integers(len(sources)))
     mesh = src.mesh
@@ -137,15 +151,16 @@ def make_frame(rng: np.random.Generator, sources: Sequence[MeshSource], index: i
         visib = float(min(obs.visible.sum() / alone, 1.0))
         if visib >= MIN_VISIB_FRACT and obs.visible.sum() >= 100:
             break
-    return Frame(index, src.name, src.obj_id, obs.rgb, obs.depth, K, mesh, T_gt, src.points, np.eye(4)[None],
-                 obs.occlusion, visib)
+    return Frame(index, src.name, src.obj_id, obs.rgb, obs.depth, K, mesh, T_gt, src.points,
+                 src.symmetries if symmetries else np.eye(4)[None], obs.occlusion, visib)
 
 
-def make_frames(sources: Sequence[MeshSource], n: int, seed: int, progress: bool = True) -> list[Frame]:
-    """n frames; frame i from np.random.default_rng([seed, FRAME_SEED_TAG, i])."""
+def make_frames(sources: Sequence[MeshSource], n: int, seed: int, progress: bool = True,
+                symmetries: bool = True) -> list[Frame]:
+    """n frames; frame i from np.random.default_rng([seed, FRAME_SEED_TAG, i]) (make_frame)."""
     from tqdm import tqdm
 
-    return [make_frame(np.random.default_rng([seed, FRAME_SEED_TAG, i]), sources, i)
+    return [make_frame(np.random.default_rng([seed, FRAME_SEED_TAG, i]), sources, i, symmetries=symmetries)
             for i in tqdm(range(n), desc="frames", disable=not progress, file=sys.stderr)]
 
 

@@ -66,6 +66,15 @@ def sanity_lines(agg_initial: dict) -> list[str]:
     return lines
 
 
+def _symmetry_note(meta: dict) -> str:
+    if meta.get("symmetries", "identity only") == "identity only":
+        return "no symmetries (identity only) for these meshes."
+    return (f"symmetries found per mesh by aligning it with itself (`bench/symmetry.py`: rotations that keep "
+            f"the surface within 2 % of the diameter; shape only, the refiner is not given the frames' random "
+            f"textures): {meta.get('symmetric_instances', '?')} of {meta['n']} instances are symmetric, and "
+            f"ADD(-S) is ADD-S for them.")
+
+
 def write_sweep_report(out: Path, res: dict, meta: dict) -> None:
     """noise_sweep.md / .json / .png."""
     out = Path(out)
@@ -96,7 +105,7 @@ def write_sweep_report(out: Path, res: dict, meta: dict) -> None:
               "`init_LXX.csv`, outputs in `estimates/`). VSD: renders through integer pixel centres (the BOP "
               "toolkit samples at +0.5 px; ~0.002 difference), test depth = the frame's noisy sensor depth, "
               "delta 15 mm, tau 0.05-0.5 d. MSSD / MSPD / ADD on "
-              f"{N_MODEL_POINTS} points uniform on the surface; no symmetries (identity only) for these meshes. "
+              f"{N_MODEL_POINTS} points uniform on the surface; " + _symmetry_note(meta) + " "
               "Times are wall-clock on this machine under `nice` with other jobs running."]
     for name, per_level in res.get("selection", {}).items():
         lines += ["", f"Which pose `{name}` returned (share of instances) and how often the divergence guard fired:", "",

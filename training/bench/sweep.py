@@ -253,6 +253,9 @@ def parse_args(argv: Sequence[str] | None = None, prog: str | None = None) -> ar
                    help="initial poses drawn like the paper's training jitter instead of the levels")
     p.add_argument("--sweep-iterations", type=int, nargs="+", default=list(SWEEP_ITERATIONS))
     p.add_argument("--sweep-level", type=float, default=SWEEP_LEVEL)
+    p.add_argument("--no-symmetries", action="store_true",
+                   help="MSSD / MSPD / ADD-S with the identity only (default: each mesh's symmetries, found by "
+                        "aligning it with itself, bench/symmetry.py)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p.parse_args(argv)
 
@@ -290,6 +293,8 @@ def _run_meta(args: argparse.Namespace, command: str, n: int, levels: list, mesh
             "date": datetime.now().astimezone().isoformat(timespec="seconds"), "model": str(model),
             "iterations": args.iterations if args.iterations is not None else "model default",
             "n": n, "seed": args.seed, "meshes": mesh_desc, "levels": levels,
+            "symmetries": "identity only" if getattr(args, "no_symmetries", False) else "found (bench/symmetry.py)",
+            "symmetric_instances": sum(len(f.symmetries) > 1 for f in frames),
             "frames": [{"instance": f.index, "mesh": f.name, "obj_id": f.obj_id, "diameter_m": f.diameter,
                         "K": f.K.tolist(), "T_gt": f.T_gt.tolist(), "occlusion": f.occlusion,
                         "visib_fract": f.visib_fract} for f in frames]}
@@ -336,7 +341,7 @@ def main(argv: Sequence[str] | None = None, prog: str | None = None, extra_metho
     progress = not args.no_progress
     args.out.mkdir(parents=True, exist_ok=True)
     sources, mesh_desc = _mesh_sources(args)
-    frames = make_frames(sources, n, args.seed, progress)
+    frames = make_frames(sources, n, args.seed, progress, symmetries=not args.no_symmetries)
     meta = _run_meta(args, command_line(prog or "python -m scflow2_training.bench_noise", argv), n, levels,
                      mesh_desc, frames)
     write_results_csv(args.out / "gt.csv", frame_estimates(frames, [f.T_gt for f in frames]))
