@@ -79,3 +79,22 @@ def test_evaluate_command_validates_a_checkpoint(trained, tmp_path, capsys):
     line = capsys.readouterr().out.strip().splitlines()[-1]
     m = re.search(r"\(step (\d+), \w+\): median ADD ([\d.]+) -> ([\d.]+) mm", line)
     assert m and int(m.group(1)) == trained[1]["step"] and float(m.group(3)) < float(m.group(2))
+
+
+def test_evaluate_symmetric_reports_add_s_for_symmetric_meshes(trained, tmp_path, capsys):
+    """--symmetric adds ADD(-S) < 0.1 d: ADD-S (never above ADD) for the samples whose mesh has a
+    symmetry, so its recall is at least the ADD recall; it counts the symmetric samples."""
+    import re
+
+    import torch
+
+    from scflow2_training.evaluate import adds_error, add_error, main
+
+    P = torch.eye(4).repeat(2, 1, 1)
+    P[1, :3, 3] = torch.tensor([0.01, 0.0, 0.0])
+    pts = torch.randn(2, 50, 3) * 0.05
+    assert torch.all(adds_error(P, torch.eye(4).repeat(2, 1, 1), pts) <= add_error(P, torch.eye(4).repeat(2, 1, 1), pts) + 1e-5)
+    main([str(CHECKPOINT), "--n", "8", "--zoo", "200", "--registry-cache", str(tmp_path / "none"), "--symmetric"])
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    m = re.search(r"ADD<0.1d [\d.]+ -> ([\d.]+) %.*ADD\(-S\)<0.1d [\d.]+ -> ([\d.]+) % \((\d+) of 8 samples symmetric", line)
+    assert m and float(m.group(2)) >= float(m.group(1)) and 0 <= int(m.group(3)) <= 8

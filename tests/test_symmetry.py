@@ -83,3 +83,19 @@ def test_benchmark_frames_carry_their_mesh_symmetries():
     g = make_frame(np.random.default_rng(0), [src], 0, symmetries=False)
     assert g.symmetries.shape == (1, 4, 4)
     np.testing.assert_array_equal(f.T_gt, g.T_gt)
+
+
+def test_symmetries_are_cached_by_mesh_content(tmp_path):
+    from scflow2_training.bench.symmetry import mesh_symmetries
+
+    cache = tmp_path / "symmetries"
+    m = trimesh.creation.box((0.1, 0.06, 0.03))
+    d1, c1 = mesh_symmetries(m, _diameter(m), cache)
+    assert len(list(cache.glob("*.npz"))) == 1
+    d2, c2 = mesh_symmetries(m, _diameter(m), cache)
+    np.testing.assert_array_equal(np.stack(d1), np.stack(d2))
+    assert c1 == c2 == []
+    other = trimesh.creation.box((0.1, 0.06, 0.031))
+    mesh_symmetries(other, _diameter(other), cache)
+    assert len(list(cache.glob("*.npz"))) == 2
+    assert mesh_symmetries(m, _diameter(m), tmp_path / "absent" / "symmetries")[0]  # no cache: computed

@@ -30,24 +30,49 @@ def add_error(P: torch.Tensor, P_gt: torch.Tensor, pts: torch.Tensor) -> torch.T
     return (transform(P, pts) - transform(P_gt, pts)).norm(dim=-1).mean(-1)
 
 
+def adds_error(P: torch.Tensor, P_gt: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
+    """(B, 4, 4), (B, 4, 4), (B, N, 3) -> (B,) ADD-S: mean distance from each estimated point to
+    the nearest ground-truth point (metres)."""
+    return torch.cdist(transform(P, pts), transform(P_gt, pts)).min(-1).values.mean(-1)
+
+
+def sample_meshes(val_zoo, n: int) -> list:
+    """The zoo entry of each of the first n validation samples (SyntheticPoseDataset's first draw
+    from default_rng([VAL_SEED, i]))."""
+    return [val_zoo[int(np.random.default_rng([VAL_SEED, i]).integers(len(val_zoo)))] for i in range(n)]
+
+
 @torch.no_grad()
-def validate(model, val_zoo, scfg: SampleConfig, n: int = 64, iters: int = 4, device="cpu") -> dict:
+def validate(model, val_zoo, scfg: SampleConfig, n: int = 64, iters: int = 4, device="cpu",
+             symmetric: np.ndarray | None = None) -> dict:
+    """symmetric: (n,) bool, whether each sample's mesh is symmetric (bench/symmetry.py); given,
+    the result also has "recall_s" / "recall_s_init": ADD(-S) < 0.1 d (ADD-S for the symmetric)."""
     was_training = model.training
     model.eval()
-    init, ref, diam = [], [], []
+    init, ref, diam, init_s, ref_s = [], [], [], [], []
     for b in validation_batches(val_zoo, scfg, n):
         b = {k: v.to(device) for k, v in b.items()}
         P = model(b, iters=iters)["poses"][-1]
         init.append(add_error(b["T0"], b["T_gt"], b["model_points"]).cpu())
         ref.append(add_error(P, b["T_gt"], b["model_points"]).cpu())
         diam.append(b["diameter"].cpu())
+        if symmetric is not None:
+            init_s.append(adds_error(b["T0"], b["T_gt"], b["model_points"]).cpu())
+            ref_s.append(adds_error(P, b["T_gt"], b["model_points"]).cpu())
     model.train(was_training)
     init, ref, diam = (torch.cat(x).numpy().astype(np.float64) for x in (init, ref, diam))
-    return {
+    out = {
         "add_init_mm": float(np.median(init) * 1000), "add_mm": float(np.median(ref) * 1000),
         "recall_init": float(np.mean(init < 0.1 * diam)), "recall": float(np.mean(ref < 0.1 * diam)),
         "improved": float(np.mean(ref < init)),
     }
+    if symmetric is not None:
+        sym = np.asarray(symmetric, bool)
+        e0 = np.where(sym, torch.cat(init_s).numpy(), init)
+        e1 = np.where(sym, torch.cat(ref_s).numpy(), ref)
+        out.update(recall_s_init=float(np.mean(e0 < 0.1 * diam)), recall_s=float(np.mean(e1 < 0.1 * diam)),
+                   n_symmetric=int(sym.sum()), recall_nonsym=float(np.mean((ref < 0.1 * diam)[~sym])) if (~sym).any() else None)
+    return out
 
 
 def main(argv=None) -> None:
@@ -73,18 +98,42 @@ def main(argv=None) -> None:
     p.add_argument("--pose-update", default=None, help="override the checkpoint's pose-update mode")
     p.add_argument("--zoo", type=int, default=2000)
     p.add_argument("--registry-cache", type=Path, default=Path("cache/meshes"))
+    p.add_argument("--symmetric", action="store_true",
+                   help="also ADD(-S) < 0.1 d: ADD-S for the samples whose mesh has a symmetry (bench/symmetry.py; "
+                        "~1-3 s per new mesh, kept in cache/symmetries)")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     _, val_zoo = build_zoo(args.zoo, 0, args.registry_cache)
+    symmetric = _symmetric_samples(val_zoo, args.n) if args.symmetric else None
     for path in args.checkpoints:
         ckpt = torch.load(path, map_location="cpu", weights_only=False)
         cfg = ModelConfig.from_dict({**ckpt["config"], **({"pose_update": args.pose_update} if args.pose_update else {})})
         model = SCFlow2Lite(cfg)
         model.load_state_dict(ckpt["model"])
         scfg = replace(SampleConfig(), crop_size=cfg.crop_size, stride=cfg.stride)
-        v = validate(model, val_zoo, scfg, n=args.n, iters=args.iters or cfg.test_iters)
+        v = validate(model, val_zoo, scfg, n=args.n, iters=args.iters or cfg.test_iters, symmetric=symmetric)
         print(f"{path} (step {ckpt.get('step')}, {cfg.pose_update.value}): median ADD {v['add_init_mm']:.2f} -> {v['add_mm']:.2f} mm, "
-              f"ADD<0.1d {100 * v['recall_init']:.1f} -> {100 * v['recall']:.1f} %, improved {100 * v['improved']:.1f} %")
+              f"ADD<0.1d {100 * v['recall_init']:.1f} -> {100 * v['recall']:.1f} %, improved {100 * v['improved']:.1f} %"
+              + (f"; ADD(-S)<0.1d {100 * v['recall_s_init']:.1f} -> {100 * v['recall_s']:.1f} % ({v['n_symmetric']} of "
+                 f"{args.n} samples symmetric; ADD<0.1d on the others {100 * v['recall_nonsym']:.1f} %)" if symmetric is not None else ""))
+
+
+def _symmetric_samples(val_zoo, n: int) -> np.ndarray:
+    """(n,) bool: does each validation sample's mesh have a symmetry (bench/symmetry.py)?"""
+    from tqdm import tqdm
+
+    from scflow2.render import PreparedMesh
+
+    from .bench.symmetry import mesh_symmetries
+    from .meshes import build_mesh
+
+    entries = sample_meshes(val_zoo, n)
+    flags = {}
+    for e in tqdm({e.name: e for e in entries}.values(), desc="symmetries"):
+        pm = PreparedMesh(build_mesh(e), name=e.name, diameter=e.diameter_m)
+        discrete, continuous = mesh_symmetries(pm.trimesh, pm.diameter)
+        flags[e.name] = bool(discrete or continuous)
+    return np.array([flags[e.name] for e in entries])
 
 
 if __name__ == "__main__":

@@ -24,7 +24,7 @@ from ..appearance import random_appearance
 from ..sample import SampleConfig, random_camera_and_pose
 from ..scene import object_hole_box, object_pixels, render_observation
 from .protocol import FRAME_SEED_TAG, FULL_SIZE, MIN_VISIB_FRACT, N_MODEL_POINTS
-from .symmetry import find_symmetries
+from .symmetry import mesh_symmetries
 
 
 # ---------------------------------------------------------------- meshes
@@ -59,10 +59,10 @@ class MeshSource:
     @property
     def symmetries(self) -> np.ndarray:
         """(M, 4, 4) symmetry set for MSSD / MSPD / ADD-S, identity first: found by aligning the
-        mesh with itself (`symmetry.find_symmetries`, ~1-3 s a mesh, once), as BOP's models_info
-        would declare them."""
+        mesh with itself (`symmetry.find_symmetries`, ~1-3 s a mesh, once; kept in cache/symmetries),
+        as BOP's models_info would declare them."""
         if self._symmetries is None:
-            discrete, continuous = find_symmetries(self.mesh.trimesh, self.mesh.diameter)
+            discrete, continuous = mesh_symmetries(self.mesh.trimesh, self.mesh.diameter)
             self._symmetries = symmetry_transforms(discrete, continuous)
         return self._symmetries
 

@@ -235,7 +235,8 @@ def write_paper_jitter_report(out: Path, res: dict, meta: dict) -> None:
     out = Path(out)
     lines = ["# Paper training jitter (synthetic 640x480 RGB-D, novel meshes)", "", _header(meta), "",
              "Initial poses: rotation N(0, 15 deg) per axis, translation N(0, (15, 15, 50) mm), as the paper's "
-             "training jitter (`sample.jitter_pose`, `SampleConfig()`).", "",
+             "training jitter (`sample.jitter_pose`, `SampleConfig()`). MSSD / MSPD / ADD(-S): " + _symmetry_note(meta)
+             + " Median ADD is plain ADD for every instance.", "",
              "| method | median ADD (mm) | median ADD / initial | AR | AR 95% CI | AR_VSD | AR_MSSD | "
              "AR_MSPD | ADD(-S)<0.1d | med rot (deg) | med trans (mm) | improved | degraded | time (ms) |",
              "|---|" + "---|" * 13]

@@ -25,7 +25,9 @@ threshold anyway if it were declared.
 
 from __future__ import annotations
 
+import hashlib
 import math
+from pathlib import Path
 
 import numpy as np
 import trimesh
@@ -131,3 +133,28 @@ def find_symmetries(mesh: trimesh.Trimesh, diameter: float, tol_frac: float = SY
         T[:3, 3] = c - R @ c  # x -> R (x - c) + c
         discrete.append(T)
     return discrete, [ContinuousSymmetry(a.copy(), c.copy()) for a in cont_axes]
+
+
+SYMMETRY_CACHE = Path(__file__).resolve().parents[2] / "cache" / "symmetries"
+
+
+def mesh_symmetries(mesh: trimesh.Trimesh, diameter: float, cache_dir: Path | None = SYMMETRY_CACHE
+                    ) -> tuple[list[np.ndarray], list[ContinuousSymmetry]]:
+    """find_symmetries with its defaults, kept in cache_dir (one .npz per mesh, named by a hash of
+    its vertices, faces, diameter and tolerance) when cache_dir's parent exists; None: no cache."""
+    if cache_dir is None or not cache_dir.parent.exists():
+        return find_symmetries(mesh, diameter)
+    h = hashlib.sha1(np.ascontiguousarray(mesh.vertices, np.float64).tobytes())
+    h.update(np.ascontiguousarray(mesh.faces, np.int64).tobytes())
+    h.update(f"{diameter:.9g} {SYM_TOL_FRAC}".encode())
+    path = cache_dir / f"{h.hexdigest()[:20]}.npz"
+    if path.exists():
+        z = np.load(path)
+        return list(z["discrete"]), [ContinuousSymmetry(a, o) for a, o in zip(z["axes"], z["offsets"])]
+    discrete, continuous = find_symmetries(mesh, diameter)
+    cache_dir.mkdir(exist_ok=True)
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez(tmp, discrete=np.reshape(discrete, (-1, 4, 4)),
+             axes=np.reshape([c.axis for c in continuous], (-1, 3)), offsets=np.reshape([c.offset_m for c in continuous], (-1, 3)))
+    tmp.replace(path)  # whole files only (parallel runs)
+    return discrete, continuous
