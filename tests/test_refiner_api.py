@@ -211,9 +211,11 @@ def test_hypotheses_rescue_only_replaces_a_pose_with_a_clearly_better_one(frame)
 
 
 def test_hypotheses_rescue_a_wrong_basin(frame):
-    """Demo frame, start 45 deg / 20 mm off the ground truth (seed 1): without the rescue the
+    """Demo frame, start 45 deg / 20 mm off the ground truth (seed 17): without the rescue the
     refiner ends in a wrong basin (ADD > 0.1 d); with it (the default) a rotated start wins
-    and reaches ADD < 0.1 d. Across seeds 0-9 it never turns a success into a failure."""
+    and reaches ADD < 0.1 d. Across seeds 0-19 it never turns a success into a failure. (Which
+    starts need the rescue depends on the model: for the step-26500 model seed 1 did; the
+    step-30544 model solves seed 1 without it.)"""
     from scflow2 import HypothesisConfig
     from scflow2.geometry import perturb_pose
 
@@ -224,12 +226,12 @@ def test_hypotheses_rescue_a_wrong_basin(frame):
     pts = pm.sample_points
     add = lambda T: np.linalg.norm(pts @ (T[:3, :3] - frame.T_gt[:3, :3]).T + (T[:3, 3] - frame.T_gt[:3, 3]), axis=1).mean()  # noqa: E731
     ok_on, ok_off = [], []
-    for seed in range(10):
+    for seed in range(20):
         T0 = perturb_pose(frame.T_gt, 45.0, 0.02, np.random.default_rng(seed))
         a, b = off.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0), on.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0)
         ok_off.append(add(a.pose) < 0.1 * pm.diameter)
         ok_on.append(add(b.pose) < 0.1 * pm.diameter)
-        if seed == 1:  # (the gauss_newton model solves every 35 deg start of seeds 0-19 without it)
+        if seed == 17:  # (the gauss_newton model solves every 35 deg start of seeds 0-19 without it)
             assert b.chosen == "hypothesis" and ok_on[-1] and not ok_off[-1]
     assert all(on_ or not off_ for on_, off_ in zip(ok_on, ok_off)) and sum(ok_on) > sum(ok_off)
 

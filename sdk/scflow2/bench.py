@@ -104,16 +104,16 @@ def bench_refine(model_dir=None, repeats: int = 20, iterations: int = 8, setting
 
 def _bench_rescue(ref, f, iterations: int, repeats: int) -> dict:
     """Cost of the multi-start rescue where it runs: refine from 45 deg / 20 mm off (a start
-    whose first pick scores below HypothesisConfig.below for the bundled model), with and
-    without the rescue."""
+    whose first pick scores below HypothesisConfig.below for the bundled model, step 30544;
+    test_hypotheses_rescue_a_wrong_basin), with and without the rescue."""
     from dataclasses import replace
 
     from . import PoseRefiner
     from .geometry import perturb_pose
     from .refine.hypotheses import HypothesisConfig
 
-    T0 = perturb_pose(f.T_gt, 45.0, 0.02, np.random.default_rng(1))
-    out = {"start": "demo frame, 45 deg / 20 mm from the ground truth (seed 1)"}
+    T0 = perturb_pose(f.T_gt, 45.0, 0.02, np.random.default_rng(17))
+    out = {"start": "demo frame, 45 deg / 20 mm from the ground truth (seed 17)"}
     for key, hyp in (("with_rescue", ref.config.hypotheses), ("without_rescue", HypothesisConfig(enabled=False))):
         r2 = PoseRefiner(ref.folder, ref.graphs, ref.manifest, replace(ref.config, hypotheses=hyp))  # same sessions
         runs = [r2.refine(f.rgb, f.depth, f.K, f.mesh, T0, iterations=iterations) for _ in range(repeats)]
