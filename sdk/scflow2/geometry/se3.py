@@ -96,7 +96,7 @@ def so3_log(R: np.ndarray) -> np.ndarray:
 def se3_exp(xi: np.ndarray) -> np.ndarray:
     """xi: (..., 6) twist [v, w] -> (..., 4, 4) pose."""
     xi = np.asarray(xi, dtype=np.float64)
-    if xi.shape == (6,):
+    if xi.shape == (6,) and np.isfinite(xi).all():  # (inf: the batched path gives NaN, math.sin raises)
         return _se3_exp_one(xi)
     v, w = xi[..., :3], xi[..., 3:]
     theta = np.linalg.norm(w, axis=-1)
@@ -115,8 +115,8 @@ def se3_exp(xi: np.ndarray) -> np.ndarray:
 
 def _se3_exp_one(xi: np.ndarray) -> np.ndarray:
     """se3_exp of one (6,) twist in scalar arithmetic: the same formulas (and Taylor branch) as
-    the batched path at a tenth of its per-call overhead (the polish and the refine loop call it
-    once a step)."""
+    the batched path at a quarter of its per-call overhead (the polish and the refine loop call
+    it once a step)."""
     v0, v1, v2, w0, w1, w2 = (float(x) for x in xi)
     theta = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
     t2 = theta * theta
