@@ -115,24 +115,22 @@ def main(argv=None) -> None:
         print(f"{path} (step {ckpt.get('step')}, {cfg.pose_update.value}): median ADD {v['add_init_mm']:.2f} -> {v['add_mm']:.2f} mm, "
               f"ADD<0.1d {100 * v['recall_init']:.1f} -> {100 * v['recall']:.1f} %, improved {100 * v['improved']:.1f} %"
               + (f"; ADD(-S)<0.1d {100 * v['recall_s_init']:.1f} -> {100 * v['recall_s']:.1f} % ({v['n_symmetric']} of "
-                 f"{args.n} samples symmetric; ADD<0.1d on the others {100 * v['recall_nonsym']:.1f} %)" if symmetric is not None else ""))
+                 f"{args.n} samples symmetric; ADD<0.1d on the others {_pct(v['recall_nonsym'])})" if symmetric is not None else ""))
+
+
+def _pct(x: float | None) -> str:
+    return "-" if x is None else f"{100 * x:.1f} %"
 
 
 def _symmetric_samples(val_zoo, n: int) -> np.ndarray:
     """(n,) bool: does each validation sample's mesh have a symmetry (bench/symmetry.py)?"""
     from tqdm import tqdm
 
-    from scflow2.render import PreparedMesh
-
-    from .bench.symmetry import mesh_symmetries
-    from .meshes import build_mesh
+    from .bench.frames import zoo_entry_source
 
     entries = sample_meshes(val_zoo, n)
-    flags = {}
-    for e in tqdm({e.name: e for e in entries}.values(), desc="symmetries"):
-        pm = PreparedMesh(build_mesh(e), name=e.name, diameter=e.diameter_m)
-        discrete, continuous = mesh_symmetries(pm.trimesh, pm.diameter)
-        flags[e.name] = bool(discrete or continuous)
+    unique = {e.name: e for e in entries}
+    flags = {name: len(zoo_entry_source(e, 0).symmetries) > 1 for name, e in tqdm(unique.items(), desc="symmetries")}
     return np.array([flags[e.name] for e in entries])
 
 

@@ -70,13 +70,18 @@ class MeshSource:
 def zoo_sources(n_procedural: int = 2000, zoo_seed: int = 0, registry_cache: Path | None = Path("cache/meshes")) -> list[MeshSource]:
     """The validation split of the training zoo (`train.build_zoo`): meshes the model has never
     seen, including a held-out family; registry meshes join when the cache exists."""
-    from ..meshes import build_mesh
     from ..train import build_zoo  # imports torch (only for the split definition)
 
     cache = registry_cache if registry_cache is not None and Path(registry_cache).exists() else None
     _, val = build_zoo(n_procedural, zoo_seed, cache)
-    return [MeshSource(e.name, k + 1, (lambda e=e: PreparedMesh(build_mesh(e), name=e.name, diameter=e.diameter_m)))
-            for k, e in enumerate(val)]
+    return [zoo_entry_source(e, k + 1) for k, e in enumerate(val)]
+
+
+def zoo_entry_source(entry, obj_id: int) -> MeshSource:
+    """A MeshSource for one training-zoo entry (`meshes.ZooEntry`), built on first use."""
+    from ..meshes import build_mesh
+
+    return MeshSource(entry.name, obj_id, lambda: PreparedMesh(build_mesh(entry), name=entry.name, diameter=entry.diameter_m))
 
 
 def file_sources(paths: Sequence[str | Path], units: str = "m") -> list[MeshSource]:

@@ -293,7 +293,7 @@ def _run_meta(args: argparse.Namespace, command: str, n: int, levels: list, mesh
             "date": datetime.now().astimezone().isoformat(timespec="seconds"), "model": str(model),
             "iterations": args.iterations if args.iterations is not None else "model default",
             "n": n, "seed": args.seed, "meshes": mesh_desc, "levels": levels,
-            "symmetries": "identity only" if getattr(args, "no_symmetries", False) else "found (bench/symmetry.py)",
+            "symmetries": "identity only" if args.no_symmetries else "found (bench/symmetry.py)",
             "symmetric_instances": sum(len(f.symmetries) > 1 for f in frames),
             "frames": [{"instance": f.index, "mesh": f.name, "obj_id": f.obj_id, "diameter_m": f.diameter,
                         "K": f.K.tolist(), "T_gt": f.T_gt.tolist(), "occlusion": f.occlusion,

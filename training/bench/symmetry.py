@@ -96,19 +96,21 @@ def find_symmetries(mesh: trimesh.Trimesh, diameter: float, tol_frac: float = SY
     cand_axes = axes + [d for d in _normal_axes(mesh) if all(abs(float(d @ a)) < 0.999 for a in axes)]
     found: list[np.ndarray] = []
 
-    def refine(R: np.ndarray) -> np.ndarray:
+    def refine(R: np.ndarray, idx: np.ndarray | None = None) -> np.ndarray:
+        """_ICP_STEPS rotation-only ICP steps; idx: R's nearest neighbours, when already queried."""
         for _ in range(_ICP_STEPS):
-            R = _kabsch(q, p[tree.query(q @ R.T)[1]])
+            R = _kabsch(q, p[idx if idx is not None else tree.query(q @ R.T)[1]])
+            idx = None
         return R
 
     def new(R: np.ndarray) -> bool:
         return rotation_angle_deg(R) >= _DUPLICATE_DEG and all(rotation_angle_deg(R @ S.T) >= _DUPLICATE_DEG for S in found)
 
-    def keep(R: np.ndarray) -> bool:
+    def keep(R: np.ndarray, idx: np.ndarray | None = None) -> bool:
         """Refine R and add it when it is a new symmetry (not about a continuous axis)."""
         if not new(R):
             return False
-        R = refine(R)
+        R = refine(R, idx)
         if not new(R) or any(float(a @ R @ a) > 1 - 1e-3 for a in cont_axes) or err(R) >= tol:
             return False  # (a turn about a continuous axis is in the continuous set already)
         found.append(R)
@@ -118,9 +120,9 @@ def find_symmetries(mesh: trimesh.Trimesh, diameter: float, tol_frac: float = SY
         for n in ORDERS:
             for k in range(1, n):
                 R = so3_exp(a * (2 * math.pi * k / n))
-                if tree.query(q @ R.T)[0].max() > _PREFILTER_FRAC * diameter:
-                    continue
-                keep(R)
+                dist, idx = tree.query(q @ R.T)
+                if dist.max() <= _PREFILTER_FRAC * diameter:
+                    keep(R, idx)
     grown = True
     while grown and len(found) < _MAX_GROUP:  # products of symmetries are symmetries (checked)
         grown = any([keep(A @ B) for A in list(found) for B in list(found)])

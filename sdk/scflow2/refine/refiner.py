@@ -109,8 +109,8 @@ class RefinerConfig:
     # own calibrated value (manifest "calibration": {"guard_min_confidence": ...}, written by
     # `python benchmarks/confidence_study.py MODEL N --write T` from 240 noise-sweep cases, L5-L50,
     # network only); no confidence check for a model without one. For the bundled model: 0.010
-    # (step 26500: AUC 0.82 for "made the pose worse"; fires on 6.7 %, of which 9 of 16 made the
-    # pose worse and 1 refined to ADD < 0.1 d).
+    # (step 30544, symmetry-aware frames: AUC 0.88 for "made the pose worse"; fires on 6.2 %, of
+    # which 9 of 15 made the pose worse and 1 refined to ADD < 0.1 d).
     guard_min_confidence: float | None = None
     # a network pose the guard rejected for low confidence or a large rotation goes on as a
     # candidate after all (status OK; selection, polish and rescue as usual) when the observed
