@@ -248,6 +248,42 @@ def test_polish_bounded_time():
     assert np.median(times) < 0.05
 
 
+def test_object_frame_step_is_the_camera_frame_step():
+    """The polish solves its Gauss-Newton step in the object frame (fixed Jacobian rows while a
+    render is reused); register.py in the camera frame. Same residuals, same step: the two poses
+    agree to rounding, the weak directions too, and a clipped (trust-region) step alike."""
+    from scflow2.geometry.se3 import so3_exp
+    from scflow2.refine.polish import _cross, _object_frame_step, point_to_plane_step
+
+    rng = np.random.default_rng(3)
+    T = make_pose(random_rotation(rng), [0.05, -0.02, 0.7])
+    p = rng.uniform(-0.05, 0.05, (500, 3))
+    n_obj = rng.normal(size=(500, 3))
+    n_obj /= np.linalg.norm(n_obj, axis=1, keepdims=True)
+    centre, radius = np.array([0.004, -0.003, 0.01]), 0.06
+    # observed points: the model moved by a small rigid motion, plus noise along the normal
+    M = make_pose(so3_exp([0.02, -0.01, 0.03]), [0.002, 0.001, -0.003])
+    x_obs = se3_act(T @ M, p) + 1e-4 * rng.normal(size=(500, 1)) * (n_obj @ T[:3, :3].T)
+    x, n = se3_act(T, p), n_obj @ T[:3, :3].T
+    r = np.einsum("ij,ij->i", n, x - x_obs)
+    wt = rng.uniform(0.2, 1.0, 500)
+    J_obj = np.concatenate([n_obj, _cross(p - centre, n_obj) / radius], 1)
+    for max_step in (0.05, 0.002):  # unclipped, clipped
+        cam = point_to_plane_step(T, x, n, r, wt, centre, radius, max_step, 1e-4, 1e-3)
+        obj = _object_frame_step(T, J_obj, r, wt, centre, radius, max_step, 1e-4, 1e-3)
+        np.testing.assert_allclose(obj[0], cam[0], atol=1e-12)
+        assert obj[1] == pytest.approx(cam[1], rel=1e-9) and obj[2] == cam[2]
+    flat = np.c_[n_obj[:, :2], np.zeros((500, 1))]  # all normals in one plane: a weak direction
+    flat /= np.linalg.norm(flat, axis=1, keepdims=True)
+    J_flat = np.concatenate([flat, _cross(p - centre, flat) / radius], 1)
+    n_flat = flat @ T[:3, :3].T
+    r_flat = np.einsum("ij,ij->i", n_flat, x - x_obs)
+    cam = point_to_plane_step(T, x, n_flat, r_flat, wt, centre, radius, 0.05, 1e-4, 1e-3)
+    obj = _object_frame_step(T, J_flat, r_flat, wt, centre, radius, 0.05, 1e-4, 1e-3)
+    np.testing.assert_allclose(obj[0], cam[0], atol=1e-12)
+    assert obj[2] == cam[2] >= 1
+
+
 # -- score ---------------------------------------------------------------------------------
 
 def ranking_cases(n_per_shape: int, seed: int, noise_m: float = 0.001, occlude_every: int = 3,

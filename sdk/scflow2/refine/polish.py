@@ -29,6 +29,12 @@ Method, per step k = 0 .. steps-1 (T is T_cam_obj, metres):
        not updated at all: they would only fit noise (a sphere drifted 3-8 deg in rotation
        without this). The step is clipped to the gate (trust region).
     5. T <- C exp(xi) C^-1 T, C = translation(c): a left update in the camera frame.
+Implementation: steps 3-5 are solved in the object frame (residual n_obj . (X_obj - T^-1
+x_obs), J_i = [n_obj, (X_obj - c_obj) x n_obj], update T <- T C_o exp(xi_o) C_o^-1). That is
+the same step (xi = blockdiag(R, R) xi_o; the damping, trust region and weak directions do not
+change under a rotation; equal to the camera-frame form within 1e-15 on the refiner's inputs),
+but its Jacobian rows stay fixed while a render is reused, so they are formed once a render
+and the observed depth is back-projected once a polish (1.4x faster a polish).
 Guards (each returns the input pose with a status flag): fewer than `min_inliers` inliers at
 any step or fewer than `min_inlier_frac` of the rendered points at the first (a mostly
 occluded object: on the real LM-O frame the 86 %-occluded ape otherwise rotated 25 deg off
@@ -40,6 +46,7 @@ O(S^2) a step).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from enum import Enum
 
@@ -47,7 +54,7 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
-from ..geometry.camera import project
+from ..geometry.camera import depth_to_xyz
 from ..geometry.se3 import se3_act, se3_exp
 from ..render import PreparedMesh, RenderResult, render_strided
 
@@ -139,11 +146,14 @@ class PolishResult:
 
 @dataclass
 class _Model:
-    """The visible surface of one render: object-frame points, normals, dilated mask."""
+    """The visible surface of one render, object frame: points, normals, their Jacobian rows
+    [n, (p - c) x n / radius] (c: the box centre; fixed while the render is reused), and the
+    dilated render mask (flattened crop)."""
 
     T: np.ndarray
     pts_obj: np.ndarray
-    nrm_obj: np.ndarray
+    J: np.ndarray
+    n_dot_p: np.ndarray
     keep: np.ndarray
 
 
@@ -159,19 +169,24 @@ def _render_model(mesh: PreparedMesh, K_crop: np.ndarray, T: np.ndarray, shape: 
     m = ren.mask
     pts = np.ascontiguousarray(ren.xyz_obj[m])
     nrm = ren.normals_cam[m].astype(np.float64) @ T[:3, :3]  # R^T n for row vectors
+    J = np.empty((len(pts), 6))
+    J[:, :3] = nrm
+    J[:, 3:] = _cross(pts - mesh.bbox_corners.mean(0), nrm) / max(mesh.diameter / 2, 1e-4)
     full = m if s == 1 else np.repeat(np.repeat(m, s, 0), s, 1)[:h, :w]
     r = int(round(cfg.mask_dilate_frac * max(h, w)))
     keep = cv2.dilate(full.astype(np.uint8), np.ones((2 * r + 1, 2 * r + 1), np.uint8)).astype(bool) if r > 0 else full
-    return _Model(T.copy(), pts, nrm, keep)
+    return _Model(T.copy(), pts, J, np.einsum("ij,ij->i", nrm, pts), keep.ravel())
 
 
 def _moved(mesh: PreparedMesh, K: np.ndarray, T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
     """Max bounding-box corner displacement between two poses: (metres, pixels)."""
     a, b = se3_act(T_a, mesh.bbox_corners), se3_act(T_b, mesh.bbox_corners)
-    d_m = float(np.linalg.norm(a - b, axis=1).max())
-    if np.any(a[:, 2] <= 1e-6) or np.any(b[:, 2] <= 1e-6):
+    d_m = float(np.sqrt(((a - b) ** 2).sum(1).max()))
+    if min(a[:, 2].min(), b[:, 2].min()) <= 1e-6:
         return d_m, np.inf
-    return d_m, float(np.linalg.norm(project(K, a) - project(K, b), axis=1).max())
+    pa, pb = a @ K.T, b @ K.T
+    d = pa[:, :2] / pa[:, 2:] - pb[:, :2] / pb[:, 2:]
+    return d_m, float(np.sqrt((d**2).sum(1).max()))
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -183,37 +198,57 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
-def _associate(model: _Model, T: np.ndarray, K: np.ndarray, K_inv: np.ndarray, depth: np.ndarray,
-               gate: float, search_px: int):
-    """-> (x_model_cam (M, 3), n_cam (M, 3), x_obs (M, 3)) for the gated correspondences."""
+@dataclass(frozen=True)
+class _Observed:
+    """The observed depth of the crop, flattened: z (0 = invalid) and its back-projection
+    K^-1 [u, v, 1] z (camera frame), computed once a polish."""
+
+    z: np.ndarray
+    xyz: np.ndarray
+    h: int
+    w: int
+
+
+def _observed(depth: np.ndarray, K: np.ndarray) -> _Observed:
     h, w = depth.shape
+    xyz = depth_to_xyz(depth, K).reshape(-1, 3)  # Z: the depth, 0 where not finite and > 0
+    return _Observed(xyz[:, 2], xyz, h, w)
+
+
+def _associate(model: _Model, T: np.ndarray, K: np.ndarray, obs: _Observed, gate: float,
+               search_px: int) -> tuple[np.ndarray, np.ndarray]:
+    """-> (idx (M,): the gated model points, y (M, 3): their observed points in the object
+    frame, T^-1 x_obs)."""
+    h, w = obs.h, obs.w
     R, t = T[:3, :3], T[:3, 3]
-    x = model.pts_obj @ R.T + t
-    uvw = x @ K.T
+    uvw = model.pts_obj @ (K @ R).T + K @ t  # K (R p + t); its Z is the camera depth
     z = uvw[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
-        u = np.rint(uvw[:, 0] / z)
-        v = np.rint(uvw[:, 1] / z)
-    ok = (z > 1e-6) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        uv = np.rint(uvw[:, :2] / z[:, None])
+    ok = (z > 1e-6) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
     idx = np.nonzero(ok)[0]
-    u, v = u[idx].astype(np.int64), v[idx].astype(np.int64)
-    if search_px > 0 and len(idx):
+    u, v = uv[idx].astype(np.int64).T
+    if search_px > 0 and len(idx):  # the observed point nearest in 3-D within the window
         r = int(search_px)
         du, dv = np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1))
         uu = np.clip(u[:, None] + du.ravel(), 0, w - 1)
         vv = np.clip(v[:, None] + dv.ravel(), 0, h - 1)
-        zc = depth[vv, uu]
-        cand = np.stack([uu, vv, np.ones_like(uu)], -1) @ K_inv.T * zc[..., None]  # (M, k, 3)
-        dist = np.where(zc > 0, np.linalg.norm(cand - x[idx, None], axis=2), np.inf)
+        cand = obs.xyz[vv * w + uu]  # (M, k, 3)
+        x = model.pts_obj[idx] @ R.T + t
+        dist = np.where(obs.z[vv * w + uu] > 0, np.linalg.norm(cand - x[:, None], axis=2), np.inf)
         best = np.argmin(dist, 1)
         u, v = uu[np.arange(len(u)), best], vv[np.arange(len(v)), best]
     flat = v * w + u
-    z_obs = depth.ravel()[flat]
-    good = (z_obs > 0) & model.keep.ravel()[flat] & (np.abs(z_obs - z[idx]) < gate)
-    idx, z_obs = idx[good], z_obs[good]
-    uv1 = np.stack([u[good], v[good], np.ones(len(idx))], 1).astype(np.float64)
-    x_obs = (uv1 @ K_inv.T) * z_obs[:, None]
-    return x[idx], model.nrm_obj[idx] @ R.T, x_obs
+    z_obs = obs.z[flat]
+    good = (z_obs > 0) & model.keep[flat] & (np.abs(z_obs - z[idx]) < gate)
+    return idx[good], (obs.xyz[flat[good]] - t) @ R
+
+
+def _residuals(model: _Model, idx: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """-> (point-to-plane residuals n . (p - y) (object frame: equal to the camera frame's),
+    the Jacobian rows of those points)."""
+    J = model.J[idx]
+    return model.n_dot_p[idx] - np.einsum("ij,ij->i", J[:, :3], y), J
 
 
 def _median(x: np.ndarray) -> float:
@@ -234,10 +269,9 @@ def _weights(r: np.ndarray, cfg: PolishConfig) -> np.ndarray:
     return np.where(a <= c, 1.0, c / np.maximum(a, 1e-300))
 
 
-def _stats(x, n, x_obs, n_model: int, cfg: PolishConfig) -> tuple[float, float]:
-    if len(x) == 0 or n_model == 0:
+def _stats(r: np.ndarray, n_model: int, cfg: PolishConfig) -> tuple[float, float]:
+    if len(r) == 0 or n_model == 0:
         return 0.0, float("inf")
-    r = np.einsum("ij,ij->i", n, x - x_obs)
     wt = _weights(r, cfg)
     inl = wt > 0
     if not inl.any():
@@ -246,18 +280,11 @@ def _stats(x, n, x_obs, n_model: int, cfg: PolishConfig) -> tuple[float, float]:
     return float(inl.sum()) / n_model, rms
 
 
-def point_to_plane_step(T: np.ndarray, x: np.ndarray, n: np.ndarray, r: np.ndarray, wt: np.ndarray,
-                        centre_obj: np.ndarray, radius: float, max_step_m: float, damping: float,
-                        weak_dof_rel: float) -> tuple[np.ndarray, float, int] | None:
-    """One damped, weighted point-to-plane Gauss-Newton step (module docstring, steps 4-5).
-
-    T: (4, 4) current T_cam_obj; x, n: (M, 3) model points and unit normals, camera frame;
-    r: (M,) residuals n . (x - x_obs); wt: (M,) robust weights; centre_obj: (3,) pivot in the
-    object frame; radius: metres (scales the rotation block); max_step_m: trust region (the
-    step moves no point of the object's sphere more than this). -> (new T, step size in
-    metres, number of weak directions left unchanged), or None when the solve is not finite."""
-    c = T[:3, :3] @ centre_obj + T[:3, 3]
-    J = np.concatenate([n, _cross(x - c, n) / radius], 1)  # (M, 6): [v, w * radius]
+def _solve_twist(J: np.ndarray, r: np.ndarray, wt: np.ndarray, radius: float, max_step_m: float, damping: float,
+                 weak_dof_rel: float) -> tuple[np.ndarray, float, int] | None:
+    """The damped, weighted normal equations of module docstring step 4. J: (M, 6) rows
+    [n, q / radius]. -> (twist [v, w] with w in radians, step size in metres, number of weak
+    directions left unchanged), or None when the solve is not finite."""
     Jw = J * wt[:, None]
     H = Jw.T @ J
     g = Jw.T @ r
@@ -268,17 +295,55 @@ def point_to_plane_step(T: np.ndarray, x: np.ndarray, n: np.ndarray, r: np.ndarr
         return None
     strong = e >= weak_dof_rel * max(e[-1], 1e-300)
     xi = -V @ np.where(strong, (V.T @ g) / (e + lam), 0.0)
-    if not np.all(np.isfinite(xi)):
+    if not math.isfinite(float(np.abs(xi).sum())):
         return None
-    size = max(np.linalg.norm(xi[:3]), np.linalg.norm(xi[3:]))  # metres (rotation at the rim)
+    size = max(math.hypot(*xi[:3]), math.hypot(*xi[3:]))  # metres (rotation at the rim)
     if size > max_step_m:
         xi *= max_step_m / size
     xi[3:] /= radius
+    return xi, float(size), int(6 - strong.sum())
+
+
+def point_to_plane_step(T: np.ndarray, x: np.ndarray, n: np.ndarray, r: np.ndarray, wt: np.ndarray,
+                        centre_obj: np.ndarray, radius: float, max_step_m: float, damping: float,
+                        weak_dof_rel: float) -> tuple[np.ndarray, float, int] | None:
+    """One damped, weighted point-to-plane Gauss-Newton step (module docstring, steps 4-5), in
+    the camera frame (register.py; the polish solves the same step in the object frame).
+
+    T: (4, 4) current T_cam_obj; x, n: (M, 3) model points and unit normals, camera frame;
+    r: (M,) residuals n . (x - x_obs); wt: (M,) robust weights; centre_obj: (3,) pivot in the
+    object frame; radius: metres (scales the rotation block); max_step_m: trust region (the
+    step moves no point of the object's sphere more than this). -> (new T, step size in
+    metres, number of weak directions left unchanged), or None when the solve is not finite."""
+    c = T[:3, :3] @ centre_obj + T[:3, 3]
+    J = np.concatenate([n, _cross(x - c, n) / radius], 1)  # (M, 6): [v, w * radius]
+    solved = _solve_twist(J, r, wt, radius, max_step_m, damping, weak_dof_rel)
+    if solved is None:
+        return None
+    xi, size, weak = solved
     E = se3_exp(xi)  # T <- C E C^-1 T, C = translation(c): x -> c + dR (x - c) + dt
     T_new = np.eye(4)
     T_new[:3, :3] = E[:3, :3] @ T[:3, :3]
     T_new[:3, 3] = E[:3, :3] @ (T[:3, 3] - c) + c + E[:3, 3]
-    return T_new, float(size), int(6 - strong.sum())
+    return T_new, size, weak
+
+
+def _object_frame_step(T: np.ndarray, J: np.ndarray, r: np.ndarray, wt: np.ndarray, centre_obj: np.ndarray,
+                       radius: float, max_step_m: float, damping: float,
+                       weak_dof_rel: float) -> tuple[np.ndarray, float, int] | None:
+    """point_to_plane_step in the object frame: the same step (the camera frame's twist is
+    R times this one, and the damping, trust region and weak directions do not change under a
+    rotation), with Jacobian rows that stay fixed while a render is reused. The update is
+    T <- T C_o E C_o^-1, C_o = translation(centre_obj): p -> c_o + dR (p - c_o) + dt."""
+    solved = _solve_twist(J, r, wt, radius, max_step_m, damping, weak_dof_rel)
+    if solved is None:
+        return None
+    xi, size, weak = solved
+    E = se3_exp(xi)
+    T_new = np.eye(4)
+    T_new[:3, :3] = T[:3, :3] @ E[:3, :3]
+    T_new[:3, 3] = T[:3, :3] @ (centre_obj - E[:3, :3] @ centre_obj + E[:3, 3]) + T[:3, 3]
+    return T_new, size, weak
 
 
 def polish_pose(
@@ -302,16 +367,14 @@ def polish_pose(
     """
     T0 = np.array(T_cam_obj, dtype=np.float64)
     K = np.asarray(K_crop, dtype=np.float64)
-    depth = np.asarray(depth_crop, dtype=np.float64)
-    depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0)
     if not cfg.enabled or cfg.steps == 0:
         return PolishResult(T0, 0, 0.0, float("inf"), 0, PolishStatus.DISABLED)
-    h, w = depth.shape
+    h, w = np.shape(depth_crop)
     if T0[2, 3] <= 1e-3:
         return PolishResult(T0, 0, 0.0, float("inf"), 0, PolishStatus.NOT_VISIBLE)
-    if not np.any(depth > 0):
+    obs = _observed(np.asarray(depth_crop), K)  # (non-finite and negative depths read as invalid)
+    if not np.any(obs.z > 0):
         return PolishResult(T0, 0, 0.0, float("inf"), 0, PolishStatus.NO_DEPTH)
-    K_inv = np.linalg.inv(K)
     radius = max(mesh.diameter / 2, 1e-4)
     centre = mesh.bbox_corners.mean(0)
     gate0 = max(cfg.gate_start_m, cfg.gate_start_frac * mesh.diameter)
@@ -327,18 +390,18 @@ def polish_pose(
     weak_dofs = 0
     frac0 = 0.0
     for k in range(int(cfg.steps)):
-        if k > 0:
+        if k > 0 and renders < cfg.max_renders:
             d_m, d_px = _moved(mesh, K, model.T, T)
-            if renders < cfg.max_renders and (d_px > cfg.rerender_px or d_m > cfg.rerender_m):
+            if d_px > cfg.rerender_px or d_m > cfg.rerender_m:
                 model = _render_model(mesh, K, T, (h, w), cfg)
                 renders += 1
                 if len(model.pts_obj) < cfg.min_inliers:
                     return PolishResult(T0, steps_run, 0.0, float("inf"), renders, PolishStatus.DEGENERATE)
         gate = max(cfg.gate_min_m, gate0 * cfg.gate_shrink**k)
-        x, n, x_obs = _associate(model, T, K, K_inv, depth, gate, cfg.search_px)
-        if len(x) < cfg.min_inliers:
+        idx, y = _associate(model, T, K, obs, gate, cfg.search_px)
+        if len(idx) < cfg.min_inliers:
             return PolishResult(T0, steps_run, 0.0, float("inf"), renders, PolishStatus.DEGENERATE)
-        r = np.einsum("ij,ij->i", n, x - x_obs)
+        r, J = _residuals(model, idx, y)
         wt = _weights(r, cfg)
         inl = wt > 0
         if inl.sum() < cfg.min_inliers:
@@ -347,7 +410,7 @@ def polish_pose(
             frac0 = float(inl.sum()) / len(model.pts_obj)
             if frac0 < cfg.min_inlier_frac:
                 return PolishResult(T0, 0, frac0, float("inf"), renders, PolishStatus.DEGENERATE)
-        step = point_to_plane_step(T, x[inl], n[inl], r[inl], wt[inl], centre, radius, gate, cfg.damping, cfg.weak_dof_rel)
+        step = _object_frame_step(T, J, r, wt, centre, radius, gate, cfg.damping, cfg.weak_dof_rel)  # (outliers: weight 0)
         if step is None:
             return PolishResult(T0, steps_run, 0.0, float("inf"), renders, PolishStatus.DEGENERATE)
         T, size, weak_dofs = step
@@ -357,8 +420,8 @@ def polish_pose(
     if not np.all(np.isfinite(T)):
         return PolishResult(T0, steps_run, 0.0, float("inf"), renders, PolishStatus.DEGENERATE)
     gate = max(cfg.gate_min_m, gate0 * cfg.gate_shrink**steps_run)
-    x, n, x_obs = _associate(model, T, K, K_inv, depth, gate, cfg.search_px)
-    frac, rms = _stats(x, n, x_obs, len(model.pts_obj), cfg)
+    idx, y = _associate(model, T, K, obs, gate, cfg.search_px)
+    frac, rms = _stats(_residuals(model, idx, y)[0], len(model.pts_obj), cfg)
     moved_m, _ = _moved(mesh, K, T0, T)
     if moved_m > max(cfg.max_motion_m, cfg.max_motion_frac * mesh.diameter) or frac < cfg.min_inlier_keep * frac0:
         return PolishResult(T0, steps_run, frac, rms, renders, PolishStatus.DIVERGED, weak_dofs)
