@@ -10,8 +10,9 @@ rates per level, and how often the divergence guard fired.
 LEVELS "paper": initial poses drawn like the paper's training jitter (bench_noise --paper-jitter);
 then ADD < 0.1 d recall and median ADD are printed too.
 
-VARIANTS_JSON maps a name to RefinerConfig keyword arguments; "register", "polish" and
-"hypotheses" take the keyword arguments of RegisterConfig / PolishConfig / HypothesisConfig.
+VARIANTS_JSON maps a name to RefinerConfig keyword arguments; "register", "polish",
+"initial_polish" and "hypotheses" take the keyword arguments of RegisterConfig / PolishConfig /
+HypothesisConfig.
 """
 
 import json
@@ -23,7 +24,7 @@ from scflow2_training.bench.frames import make_frames, zoo_sources
 from scflow2_training.bench.methods import Scflow2Method, initial_method
 from scflow2_training.bench.sweep import run_paper_jitter, run_sweep
 
-NESTED = {"register": RegisterConfig, "polish": PolishConfig, "hypotheses": HypothesisConfig}
+NESTED = {"register": RegisterConfig, "polish": PolishConfig, "initial_polish": PolishConfig, "hypotheses": HypothesisConfig}
 
 
 def main(model: str, levels: str, n: str, variants: str, seed: str = "0") -> None:

@@ -55,6 +55,7 @@ def test_one_uncroppable_object_does_not_stop_the_others(refiner, frame):
                                        ({"guard_override_score": 0.0}, "guard_override_score"),
                                        ({"select_margin": -0.1}, "select_margin"), ({"min_score": 1.5}, "min_score"), ({"passes": 0}, "passes"),
                                        ({"polish_initial_min_move": -1.0}, "polish_initial_min_move"),
+                                       ({"repass_min_move": -0.1}, "repass_min_move"),
                                        ({"polish_tolerance": -0.1}, "polish_tolerance")])
 def test_config_is_validated(kw, match):
     with pytest.raises(InputError, match=match):
@@ -96,18 +97,20 @@ def test_manifest_constants_must_match_the_sdk(tmp_path):
 
 def test_registration_rescue_only_adds_a_better_candidate(frame):
     """With the rescue forced (rescue_below = 1) the returned score is never lower than
-    without it, and its time is reported; disabled, it never runs."""
-    from scflow2 import RegisterConfig
+    without it, and its time is reported; disabled, it never runs (the multi-start rescue off in
+    both, so that only the registration differs)."""
+    from scflow2 import HypothesisConfig, RegisterConfig
     from scflow2.geometry import perturb_pose
 
     T0 = perturb_pose(frame.T_init, 20.0, 0.02, np.random.default_rng(7))
     d = scflow2.default_model_dir()
-    forced = PoseRefiner.from_onnx(d, config=RefinerConfig(register=RegisterConfig(rescue_below=1.0)))
-    off = PoseRefiner.from_onnx(d, config=RefinerConfig(register=RegisterConfig(enabled=False)))
+    no_hyp = HypothesisConfig(enabled=False)
+    forced = PoseRefiner.from_onnx(d, config=RefinerConfig(register=RegisterConfig(rescue_below=1.0), hypotheses=no_hyp))
+    off = PoseRefiner.from_onnx(d, config=RefinerConfig(register=RegisterConfig(enabled=False), hypotheses=no_hyp))
     a = forced.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0)
     b = off.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0)
     assert a.score >= b.score and a.timings_ms["register_ms"] > 0.5 and b.timings_ms["register_ms"] < 0.5
-    assert b.chosen != "registered" and a.chosen in CHOSEN and a.chosen != "hypothesis"
+    assert b.chosen != "registered" and a.chosen in CHOSEN
 
 
 def test_two_passes_continue_from_the_first(frame):
@@ -123,6 +126,12 @@ def test_two_passes_continue_from_the_first(frame):
     assert len(one.poses) == 4 and len(two.poses) == 7
     np.testing.assert_allclose(two.poses[3], one.poses[3], atol=1e-9)  # pass 1 is the same
     assert not np.allclose(two.poses[4], two.poses[3]) and two.timings_ms["crop_render_passes"] > 0
+    # repass_min_move: the second pass only where the first moved the object further than that
+    moved = np.linalg.norm(one.poses[3][:3, 3] - one.poses[0][:3, 3]) / frame.mesh.diameter
+    for min_move, n_poses in ((moved / 4, 7), (10.0, 4)):
+        r = PoseRefiner.from_onnx(d, config=RefinerConfig(select_by_score=False, passes=2, repass_min_move=min_move)).refine(
+            frame.rgb, frame.depth, frame.K, frame.mesh, T0, iterations=3)
+        assert len(r.poses) == n_poses
 
 
 @pytest.mark.parametrize("order, first, second", [

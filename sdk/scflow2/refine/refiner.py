@@ -63,6 +63,13 @@ class RefinerConfig:
     # 40.1; full pipeline one vs two passes of 4: L10 99.2 / 98.7, L30 81.6 / 82.7, L50 40.1 /
     # 52.2, at ~1.6x the time. Default 1 (speed).
     passes: int = 1
+    # ... where pass k > 1 runs only for an object whose previous pass moved some point of its
+    # box further than this x the diameter (a crop made far from where the object ended up);
+    # 0: every pass runs for every object. Step-30544 model, paper-jitter frames (64, tuning
+    # seeds 0 / 3, `benchmarks/refiner_variants.py ... paper`): passes=2 ADD < 0.1 d 90.6 / 79.7 ->
+    # 93.8 / 79.7 %, AR 93.9 / 84.5 -> 96.9 / 84.0, degraded 1.6 / 1.6 -> 3.1 / 6.2 %; with
+    # repass_min_move 0.2 the same at 0.88 / 0.65 of passes=2's median time (0.3: 92.2 % on seed 0)
+    repass_min_move: float = 0.0
     polish: PolishConfig = PolishConfig()  # depth polish after the network (polish.py)
     register: RegisterConfig = RegisterConfig()  # NN-ICP rescue of poorly scoring results (register.py)
     hypotheses: HypothesisConfig = HypothesisConfig()  # multi-start rescue of poorly scoring results (hypotheses.py)
@@ -89,16 +96,21 @@ class RefinerConfig:
     polish_tolerance: float = 0.02
     # also polish the initial pose when another candidate scored best, and hold the others to
     # the margin against the better of the two, so that a small input error is not traded for a
-    # pose that merely scores alike (a depth-ambiguous turn, say; test_refiner_api). Off by
-    # default: tuned on the noise sweep's seed-0 frames (64 per level, `benchmarks/refiner_
-    # variants.py`) it helped (AR L3 / L5 / L10 99.3 / 98.4 / 96.5 -> 99.6 / 98.7 / 98.0, degraded
-    # L3 1.6 -> 0 %, L10 3.1 -> 1.6 %), but on held-out seeds 1 and 2 it did not (AR L3..L50 seed 1
-    # 98.5 / 98.9 / 96.1 / 92.7 / 87.2 / 59.0 -> 98.9 / 98.5 / 96.7 / 91.5 / 86.7 / 58.2, seed 2
-    # 98.6 / 98.1 / 95.7 / 93.3 / 84.1 / 53.1 -> 98.6 / 97.9 / 95.3 / 92.7 / 83.2 / 53.1; degraded
-    # shares alike), and it costs one more polish and score (6.9 -> 13.7 ms on the sample frame,
-    # idle). Gating it on the initial pose's score (>= 0.3 / 0.5) or on the best candidate's lead
-    # over it (<= 0.1 / 0.2 / 0.35) lost the seed-0 L10 gain.
-    polish_initial: bool = False
+    # pose that merely scores alike (a depth-ambiguous turn, say; test_refiner_api). On since the
+    # step-30544 model, with the cheaper settings of initial_polish below. Measured on the noise
+    # sweep's seed-0 frames (64 per level, `benchmarks/refiner_variants.py`), off -> on: AR L3 /
+    # L5 / L10 / L20 / L30 99.8 / 98.7 / 98.6 / 96.6 / 93.4 -> 99.8 / 99.7 / 99.3 / 96.9 / 93.0,
+    # degraded L5 1.6 -> 0 %, the rest unchanged (L50 64.6 either way); the full polish settings
+    # for the initial pose: the same AR within 0.1. Paper-jitter frames (seeds 0 / 3, 64 each):
+    # identical (ADD < 0.1 d 90.6 / 79.7 %); limiting it to moves <= 0.25 / 0.5 d changed nothing
+    # beyond one frame. Step-26500 model, seed 0: L3 / L5 / L10 99.3 / 98.4 / 96.5 -> 99.6 / 98.7 /
+    # 98.0, degraded L3 1.6 -> 0 %, L10 3.1 -> 1.6 % (held-out seeds 1 and 2 then: AR within 1.2).
+    polish_initial: bool = True
+    # the settings of that polish of the initial pose (the best candidate's polish uses `polish`):
+    # one render (the initial pose's crop render, every 4th pixel), 4 steps. Sample frame, paired,
+    # idle: polish stage 5.9 ms without the initial pose's polish, 9.0 ms with these settings,
+    # 10.0 ms at stride 2, 11.9 ms with the full polish settings
+    initial_polish: PolishConfig = PolishConfig(steps=4, max_renders=1, render_stride=4)
     # ... only when the best candidate moved some point of the object's box further than this x
     # the diameter from the initial pose (closer, its own polish stands for both)
     polish_initial_min_move: float = 0.05
@@ -135,6 +147,8 @@ class RefinerConfig:
             raise InputError("RefinerConfig guard thresholds must be positive.")
         if not 0.0 <= self.polish_tolerance <= 1.0:
             raise InputError(f"RefinerConfig.polish_tolerance must be in [0, 1] (score units), got {self.polish_tolerance}.")
+        if not self.repass_min_move >= 0.0:
+            raise InputError(f"RefinerConfig.repass_min_move must be >= 0 (diameters), got {self.repass_min_move}.")
         if not self.polish_initial_min_move >= 0.0:
             raise InputError(f"RefinerConfig.polish_initial_min_move must be >= 0 (diameters), got {self.polish_initial_min_move}.")
         if not 0.0 <= self.select_margin < 1.0:
@@ -284,7 +298,8 @@ class PoseRefiner:
         preps = [self._prepare(rgb, depth, K, m, P) for m, P in zip(prepared_meshes, P0s)]
         t["crop_render"] = time.perf_counter()
         stage = _new_stage()
-        trajectories, confidences = self._network(rgb, depth, K, prepared_meshes, preps, n_iter, self.config.passes, stage)
+        trajectories, confidences = self._network(rgb, depth, K, prepared_meshes, preps, n_iter, self.config.passes, stage,
+                                                  self.config.repass_min_move)
         picks = []
         for i, p in enumerate(preps):  # guard, then score / polish / register (section 2, step 7)
             conf = confidences[i][-1] if confidences[i] else None
@@ -348,7 +363,9 @@ class PoseRefiner:
         cfg = self.config.polish
         starts = [j] + ([0] if j and self._polish_initial_too(mesh, p.K_crop, P0, cands[j]) else [])
         for b in starts:  # the best candidate's polish, and the initial pose's own
-            pol = polish_pose(mesh, p.K_crop, cands[b], p.depth_crop, cfg, ren=renders[b] if cfg.render_stride == s else None)
+            c = cfg if b == starts[0] else self.config.initial_polish
+            ren = renders[b] if c.render_stride == s else subsample(p.ren, c.render_stride) if b == 0 and p.ren is not None else None
+            pol = polish_pose(mesh, p.K_crop, cands[b], p.depth_crop, c, ren=ren)
             if pol.status is PolishStatus.OK:
                 add("polished" if b == starts[0] else "polished initial", pol.pose, b,
                     self.config.polish_tolerance if b else 0.0)
@@ -373,7 +390,8 @@ class PoseRefiner:
         some point of the object's box further than config.polish_initial_min_move x the diameter
         from P0 (the box corners bound the move of every point of the object)."""
         cfg = self.config
-        return cfg.polish_initial and _moved(mesh, K_crop, P0, T)[0] > cfg.polish_initial_min_move * mesh.diameter
+        return (cfg.polish_initial and cfg.polish.enabled
+                and _moved(mesh, K_crop, P0, T)[0] > cfg.polish_initial_min_move * mesh.diameter)
 
     _guard_reason = "the refined pose was implausible (moved or rotated too far, or low network confidence); initial pose kept"
 
@@ -404,16 +422,19 @@ class PoseRefiner:
         return pose_score(mesh, p.K_crop, P, p.depth_crop, stride=SCORE_STRIDE).score >= th
 
     def _network(self, rgb, depth, K, meshes: list[PreparedMesh], preps: list[_Prepared], n_iter: int, passes: int,
-                 stage: dict) -> tuple[list[list[np.ndarray]], list[list[float]]]:
+                 stage: dict, repass_min_move: float = 0.0) -> tuple[list[list[np.ndarray]], list[list[float]]]:
         """The network's passes for each prepared object (pass k > 1 re-crops and re-renders at
-        the previous pass's pose) -> (trajectory, confidences) per object (the trajectory
-        starts with its P0; objects that cannot run keep only that)."""
+        the previous pass's pose, for the objects that pass moved further than repass_min_move x
+        their diameter) -> (trajectory, confidences) per object (the trajectory starts with its
+        P0; objects that cannot run keep only that)."""
         trajectories = [[p.P0] for p in preps]
         confidences: list[list[float]] = [[] for _ in preps]
         run = [i for i, p in enumerate(preps) if p.status in (Status.OK, Status.NO_DEPTH)]
         todo = [(i, preps[i]) for i in run]
         for k in range(passes if n_iter else 0):
             if k:  # re-crop, re-render at the last pose
+                run = [i for i, q in todo if repass_min_move <= 0 or np.all(np.isfinite(trajectories[i][-1])) and
+                       _moved(meshes[i], K, q.P0, trajectories[i][-1])[0] > repass_min_move * meshes[i].diameter]
                 t1 = time.perf_counter()
                 todo = [(i, self._prepare(rgb, depth, K, meshes[i], trajectories[i][-1])) for i in run
                         if np.all(np.isfinite(trajectories[i][-1])) and trajectories[i][-1][2, 3] > 1e-3]
