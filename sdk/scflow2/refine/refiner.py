@@ -364,7 +364,9 @@ class PoseRefiner:
         starts = [j] + ([0] if j and self._polish_initial_too(mesh, p.K_crop, P0, cands[j]) else [])
         for b in starts:  # the best candidate's polish, and the initial pose's own
             c = cfg if b == starts[0] else self.config.initial_polish
-            ren = renders[b] if c.render_stride == s else subsample(p.ren, c.render_stride) if b == 0 and p.ren is not None else None
+            ren = renders[b] if c.render_stride == s else None
+            if ren is None and b == 0 and p.ren is not None:  # the initial pose: its crop render, subsampled
+                ren = subsample(p.ren, c.render_stride)
             pol = polish_pose(mesh, p.K_crop, cands[b], p.depth_crop, c, ren=ren)
             if pol.status is PolishStatus.OK:
                 add("polished" if b == starts[0] else "polished initial", pol.pose, b,
