@@ -283,7 +283,8 @@ def test_guard_override_keeps_a_guarded_pose_the_depth_supports(frame):
 def test_polish_initial_keeps_a_small_input_error_against_a_pose_that_only_scores_alike():
     """A square prism seen so that a 90 deg turn about its axis gives the same depth: the
     network's pose (forced to that turn of the truth) scores like the truth. With polish_initial
-    (default) the initial pose's own polish (3 deg / 3 mm start) scores as well, so the turned
+    (default) the initial pose's own polish (3 deg / 3 mm start, RefinerConfig.initial_polish's
+    cheaper settings) scores as well, so the turned
     pose is not clearly better and the input's polish is returned; without it, the turned pose
     beats the unpolished input and comes back 90 deg off."""
     from scflow2.demo import DEMO_K, pose_errors
@@ -302,8 +303,8 @@ def test_polish_initial_keeps_a_small_input_error_against_a_pose_that_only_score
     T_turned = T_gt @ make_pose(so3_exp([0, 0, np.pi / 2]), [0, 0, 0])
     d = scflow2.default_model_dir()
 
-    def run(on: bool):
-        ref = PoseRefiner.from_onnx(d, config=RefinerConfig(polish_initial=on))
+    def run(on: bool, **kw):
+        ref = PoseRefiner.from_onnx(d, config=RefinerConfig(polish_initial=on, **kw))
         C = make_pose(np.eye(3), ref.prepare_mesh(prism).centred[1])
         network = ref._network
 
@@ -318,6 +319,10 @@ def test_polish_initial_keeps_a_small_input_error_against_a_pose_that_only_score
     assert on.chosen == "polished initial" and pose_errors(prism, on.pose, T_gt)["rot_deg"] < 2.0
     assert off.chosen in ("network", "polished") and pose_errors(prism, off.pose, T_gt)["rot_deg"] > 80.0
     assert on.score >= off.score - 0.03  # (within the margin of the turned pose)
+    # the input's polish runs with RefinerConfig.initial_polish: disabled there, it is as if off
+    from scflow2 import PolishConfig
+    no_input_polish = run(True, initial_polish=PolishConfig(enabled=False))
+    assert no_input_polish.chosen == off.chosen and np.allclose(no_input_polish.pose, off.pose)
 
 
 def test_polish_tolerance_lets_the_polish_replace_the_network_pose(frame):

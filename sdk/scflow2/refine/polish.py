@@ -34,7 +34,7 @@ x_obs), J_i = [n_obj, (X_obj - c_obj) x n_obj], update T <- T C_o exp(xi_o) C_o^
 the same step (xi = blockdiag(R, R) xi_o; the damping, trust region and weak directions do not
 change under a rotation; equal to the camera-frame form within 1e-15 on the refiner's inputs),
 but its Jacobian rows stay fixed while a render is reused, so they are formed once a render
-and the observed depth is back-projected once a polish (1.4x faster a polish).
+and the observed depth is back-projected once a polish (4.6 vs 5.1 ms a polish, paired, idle).
 Guards (each returns the input pose with a status flag): fewer than `min_inliers` inliers at
 any step or fewer than `min_inlier_frac` of the rendered points at the first (a mostly
 occluded object: on the real LM-O frame the 86 %-occluded ape otherwise rotated 25 deg off
