@@ -54,7 +54,7 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
-from ..geometry.camera import depth_to_xyz
+from ..geometry.camera import depth_to_xyz, project
 from ..geometry.se3 import se3_act, se3_exp
 from ..render import PreparedMesh, RenderResult, render_strided
 
@@ -181,12 +181,10 @@ def _render_model(mesh: PreparedMesh, K_crop: np.ndarray, T: np.ndarray, shape: 
 def _moved(mesh: PreparedMesh, K: np.ndarray, T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
     """Max bounding-box corner displacement between two poses: (metres, pixels)."""
     a, b = se3_act(T_a, mesh.bbox_corners), se3_act(T_b, mesh.bbox_corners)
-    d_m = float(np.sqrt(((a - b) ** 2).sum(1).max()))
+    d_m = float(np.linalg.norm(a - b, axis=1).max())
     if min(a[:, 2].min(), b[:, 2].min()) <= 1e-6:
         return d_m, np.inf
-    pa, pb = a @ K.T, b @ K.T
-    d = pa[:, :2] / pa[:, 2:] - pb[:, :2] / pb[:, 2:]
-    return d_m, float(np.sqrt((d**2).sum(1).max()))
+    return d_m, float(np.linalg.norm(project(K, a) - project(K, b), axis=1).max())
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:

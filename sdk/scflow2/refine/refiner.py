@@ -435,8 +435,8 @@ class PoseRefiner:
         todo = [(i, preps[i]) for i in run]
         for k in range(passes if n_iter else 0):
             if k:  # re-crop, re-render at the last pose
-                run = [i for i, q in todo if repass_min_move <= 0 or np.all(np.isfinite(trajectories[i][-1])) and
-                       _moved(meshes[i], K, q.P0, trajectories[i][-1])[0] > repass_min_move * meshes[i].diameter]
+                run = [i for i, q in todo if repass_min_move <= 0  # (a non-finite pose: NaN > x is False)
+                       or _moved(meshes[i], K, q.P0, trajectories[i][-1])[0] > repass_min_move * meshes[i].diameter]
                 t1 = time.perf_counter()
                 todo = [(i, self._prepare(rgb, depth, K, meshes[i], trajectories[i][-1])) for i in run
                         if np.all(np.isfinite(trajectories[i][-1])) and trajectories[i][-1][2, 3] > 1e-3]
