@@ -104,6 +104,19 @@ def test_deterministic_by_seed_and_index(zoo, ds) -> None:
     assert not torch.equal(ds[0]["T_gt"], ds[1]["T_gt"])
 
 
+def test_size_bias_draws_small_objects_more_often(zoo, ds) -> None:
+    assert ds.object_index(np.random.default_rng(5)) == np.random.default_rng(5).integers(len(zoo))  # bias 0: the old stream
+    biased = D.SyntheticPoseDataset(zoo, seed=0, curriculum=None, size_bias=2.0)
+    d = np.array([e.diameter_m for e in zoo])
+    rng = np.random.default_rng(0)
+    counts = np.bincount([biased.object_index(rng) for _ in range(20_000)], minlength=len(zoo)) / 20_000
+    expected = d ** -2 / np.sum(d ** -2)
+    assert np.allclose(counts, expected, atol=0.015), (counts, expected)
+    assert counts[np.argmin(d)] > 1.5 / len(zoo) > counts[np.argmax(d)]  # the smallest drawn far more than uniformly
+    with pytest.raises(ValueError, match="size_bias"):
+        D.SyntheticPoseDataset(zoo, size_bias=-1)
+
+
 def test_keys_shapes_dtypes_and_ranges(samples) -> None:
     for s in samples:
         assert set(s) == set(EXPECTED)

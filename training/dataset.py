@@ -37,16 +37,24 @@ class Curriculum:
 
 
 class SyntheticPoseDataset(Dataset):
-    """entries: meshes to draw from (one split only); length: virtual epoch length."""
+    """entries: meshes to draw from (one split only); length: virtual epoch length; size_bias:
+    the object of a sample is drawn with probability proportional to diameter ** -size_bias (0:
+    uniformly, the stream of every run before it; 1: objects under 80 mm make ~26 % of the
+    samples instead of ~12 % with diameters uniform in 50-300 mm). Distractors stay uniform."""
 
     def __init__(self, entries: list[ZooEntry], cfg: SampleConfig = SampleConfig(), seed: int = 0,
-                 length: int = 10_000_000, curriculum: Curriculum | None = Curriculum(), start: int = 0):
+                 length: int = 10_000_000, curriculum: Curriculum | None = Curriculum(), start: int = 0,
+                 size_bias: float = 0.0):
         if not entries:
             raise ValueError("SyntheticPoseDataset needs at least one mesh entry.")
+        if not (np.isfinite(size_bias) and size_bias >= 0):
+            raise ValueError(f"size_bias must be >= 0, got {size_bias}.")
         for e in entries:  # never train on BOP / YCB / LineMOD / T-LESS objects
             check_allowed(e.name, str(e.source))
         self.entries, self.cfg, self.seed = list(entries), cfg, seed
         self.length, self.curriculum, self.start = length, curriculum, start
+        w = np.array([e.diameter_m for e in self.entries], np.float64) ** -float(size_bias)
+        self._p = w / w.sum() if size_bias else None
         self._cache: dict[str, tuple[PreparedMesh, np.ndarray]] = {}
 
     def __len__(self) -> int:
@@ -63,6 +71,11 @@ class SyntheticPoseDataset(Dataset):
             self._cache[e.name] = (pm, pts)
         return self._cache[e.name]
 
+    def object_index(self, rng: np.random.Generator) -> int:
+        """The entry of a sample's object (size_bias; uniform draws exactly as before it)."""
+        n = len(self.entries)
+        return int(rng.integers(n) if self._p is None else rng.choice(n, p=self._p))
+
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         return {k: torch.from_numpy(np.asarray(v)) for k, v in self.sample_arrays(i).items()}
 
@@ -72,7 +85,7 @@ class SyntheticPoseDataset(Dataset):
         index = self.start + int(i)
         rng = np.random.default_rng([self.seed, index])
         cfg = self.cfg if self.curriculum is None else replace(self.cfg, noise_scale=self.curriculum.scale(index))
-        mesh, pts = self._mesh(int(rng.integers(len(self.entries))))
+        mesh, pts = self._mesh(self.object_index(rng))
         other, _ = self._mesh(int(rng.integers(len(self.entries))))
         distractors = [(other, random_appearance(rng, len(other.vertices)))] if other is not mesh else []
         lap("mesh+distractor")

@@ -88,6 +88,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--registry-cache", type=Path, default=Path("cache/meshes"))
     p.add_argument("--curriculum-start", type=float, default=0.35)
     p.add_argument("--curriculum-samples", type=int, default=60_000)
+    p.add_argument("--size-bias", type=float, default=0.0,
+                   help="draw objects with probability ~ diameter^-bias (0: uniform; 1: twice as many under 80 mm)")
     p.add_argument("--val-every", type=int, default=500)
     p.add_argument("--val-samples", type=int, default=64)
     p.add_argument("--ckpt-minutes", type=float, default=5.0)
@@ -175,7 +177,8 @@ def main(argv=None) -> None:
     train_zoo, val_zoo = build_zoo(args.zoo, args.seed, args.registry_cache)
     scfg = replace(SampleConfig(), crop_size=cfg.crop_size, stride=cfg.stride)
     cur = Curriculum(args.curriculum_start, args.curriculum_samples)
-    ds = SyntheticPoseDataset(train_zoo, scfg, seed=args.seed * 1000 + rank, curriculum=cur, start=step * args.batch)
+    ds = SyntheticPoseDataset(train_zoo, scfg, seed=args.seed * 1000 + rank, curriculum=cur, start=step * args.batch,
+                              size_bias=args.size_bias)
     skipped = 0
     loader = make_loader(ds, args, start=step * args.batch)
     print(f"meshes: {len(train_zoo)} train / {len(val_zoo)} val; params {sum(p.numel() for p in model.parameters()):,}; device {device}")
