@@ -111,6 +111,13 @@ def test_registration_rescue_only_adds_a_better_candidate(frame):
     b = off.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0)
     assert a.score >= b.score and a.timings_ms["register_ms"] > 0.5 and b.timings_ms["register_ms"] < 0.5
     assert b.chosen != "registered" and a.chosen in CHOSEN
+    # accept_min: a registered pose scoring below it is no candidate (it runs, and adds nothing)
+    c = PoseRefiner.from_onnx(d, config=RefinerConfig(register=RegisterConfig(rescue_below=1.0, accept_min=1.0),
+                                                      hypotheses=no_hyp)).refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0)
+    assert c.timings_ms["register_ms"] > 0.5 and c.chosen == b.chosen and c.score == b.score
+    np.testing.assert_array_equal(c.pose, b.pose)
+    with pytest.raises(InputError, match="accept_min"):
+        RegisterConfig(accept_min=1.5)
 
 
 def test_two_passes_continue_from_the_first(frame):

@@ -347,10 +347,10 @@ class PoseRefiner:
                 names, cands, renders = names + [name], cands + [T], renders + [render_strided(mesh, p.K_crop, T, shape, s)]
         scores = [pose_score(mesh, p.K_crop, T, p.depth_crop, stride=s, ren=r).score for T, r in zip(cands, renders)]
 
-        def add(name: str, T: np.ndarray, base: int, tolerance: float = 0.0) -> None:
+        def add(name: str, T: np.ndarray, base: int, tolerance: float = 0.0, floor: float = 0.0) -> None:
             ren = render_strided(mesh, p.K_crop, T, shape, s)
             sc = pose_score(mesh, p.K_crop, T, p.depth_crop, stride=s, ren=ren).score
-            if sc > scores[base] - tolerance:
+            if sc > scores[base] - tolerance and sc >= floor:
                 if sc <= scores[base]:
                     scores[base] = -np.inf  # replaced by its refinement (within the tolerance)
                 names.append(name)
@@ -376,7 +376,7 @@ class PoseRefiner:
         if reg_cfg.enabled and scores[j] < reg_cfg.rescue_below:
             reg = register_pose(mesh, p.K_crop, cands[j], p.depth_crop, reg_cfg, ren=renders[j])
             if reg.status is PolishStatus.OK:
-                add("registered", reg.pose, j)
+                add("registered", reg.pose, j, floor=reg_cfg.accept_min)
             j = int(np.argmax(scores))
         i_in = names.index("polished initial") if "polished initial" in names else 0  # the input's best version
         if j != i_in and scores[j] < scores[i_in] + self.config.select_margin:

@@ -39,7 +39,8 @@ from .polish import PolishConfig, PolishResult, PolishStatus, _moved, _weights, 
 @dataclass(frozen=True)
 class RegisterConfig:
     """Registration rescue settings (module docstring). enabled: run it at all; rescue_below:
-    the refiner runs it only when the best candidate's pose_score is below this.
+    the refiner runs it only when the best candidate's pose_score is below this; accept_min:
+    the registered pose becomes a candidate only if it scores at least this.
 
     Defaults measured on the noise sweep's frames (40 per level, step-8048 model, BOP AR x 100,
     `python benchmarks/refiner_variants.py`): without the rescue L30 69.4, L50 28.0; with
@@ -49,6 +50,13 @@ class RegisterConfig:
 
     enabled: bool = True
     rescue_below: float = 0.6
+    # the rescue runs because no candidate reached rescue_below; its result must reach it too.
+    # Step-37500 model, tuning seeds 0 / 3 (`benchmarks/refiner_variants.py`, 64 per level): every
+    # registered pick that ended within 0.1 d MSSD scored >= 0.70 (30 of 50), every one that made
+    # the pose worse 0.31-0.49 (4). 0 -> 0.6: degraded seed 0 L50 3.1 -> 1.6 %, seed 3 L40 3.1 ->
+    # 1.6 %; AR seed 0 L40 / L50 83.1 / 69.1 -> 82.3 / 67.9, seed 3 L30 / L40 / L50 88.3 / 76.1 /
+    # 68.0 -> 88.6 / 76.2 / 69.9, L10-L20 equal; paper jitter ADD < 0.1 d 92.2 / 81.2 -> 93.8 / 81.2 %
+    accept_min: float = 0.6
     distances_m: tuple[float, ...] = (0.03, 0.01, 0.005)
     steps_per_distance: int = 8
     max_model_points: int = 1500
@@ -69,6 +77,8 @@ class RegisterConfig:
             raise InputError("RegisterConfig: steps_per_distance in [1, 30], render_stride >= 1 and scene_stride >= 1 are required.")
         if not 0.0 <= self.rescue_below <= 1.0:
             raise InputError(f"RegisterConfig.rescue_below must be in [0, 1], got {self.rescue_below}.")
+        if not 0.0 <= self.accept_min <= 1.0:
+            raise InputError(f"RegisterConfig.accept_min must be a score in [0, 1], got {self.accept_min}.")
 
 
 def _scene_points(depth: np.ndarray, K: np.ndarray, mask: np.ndarray, T: np.ndarray, diameter: float,
