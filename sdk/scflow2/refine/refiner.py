@@ -80,7 +80,9 @@ class RefinerConfig:
     select_margin: float = 0.03
     # nor if it scores below this (the depth supports none of the candidates). 0.3 measured (noise-
     # sweep frames, 40 per level, L3-L50): degraded L40 2 -> 1, L50 2 -> 1 of 40, successes unchanged
-    # (0.2-0.4 alike; 0.5 loses successes at L20-L50)
+    # (0.2-0.4 alike; 0.5 loses successes at L20-L50). Step-37500 model, tuning seeds 0 / 3 (64 per
+    # level): 0.45 / 0.55 lost 3-5 AR at L50 (seed 0 67.9 -> 63.8 / 64.8, seed 3 69.9 -> 66.8 / 64.8)
+    # for 1-2 frames fewer made worse at L40-L50
     min_score: float = 0.3
     # a refined candidate's (network, hypothesis) depth polish replaces it even when it scores up
     # to this much lower: the polish is the finer of the two, and score differences this small are
