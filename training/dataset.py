@@ -53,8 +53,10 @@ class SyntheticPoseDataset(Dataset):
             check_allowed(e.name, str(e.source))
         self.entries, self.cfg, self.seed = list(entries), cfg, seed
         self.length, self.curriculum, self.start = length, curriculum, start
-        w = np.array([e.diameter_m for e in self.entries], np.float64) ** -float(size_bias)
-        self._p = w / w.sum() if size_bias else None
+        self._p = None  # uniform
+        if size_bias:
+            w = np.array([e.diameter_m for e in self.entries], np.float64) ** -float(size_bias)
+            self._p = w / w.sum()
         self._cache: dict[str, tuple[PreparedMesh, np.ndarray]] = {}
 
     def __len__(self) -> int:

@@ -328,7 +328,8 @@ class PoseRefiner:
         """Section 2, step 7: score the initial pose and the proposals ((name, pose): the
         network's pose, or the rescue's results) against the observed depth in p's crop, polish
         the best; if the best score is still below config.register.rescue_below, register the
-        best pose by nearest-neighbour ICP (register.py); return the best-scoring candidate
+        best pose by nearest-neighbour ICP (register.py; its result is a candidate only if it
+        scores >= config.register.accept_min); return the best-scoring candidate
         (a refined candidate's polish replaces it when within config.polish_tolerance below it;
         ties keep the earlier one, so the initial pose wins a tie; a candidate that beats the
         initial pose by less than config.select_margin, or scores below config.min_score, does
