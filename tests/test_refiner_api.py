@@ -53,6 +53,8 @@ def test_one_uncroppable_object_does_not_stop_the_others(refiner, frame):
                                        ({"guard_max_shift_diameters": 0}, "guard"),
                                        ({"guard_min_confidence": 1.5}, "confidence"),
                                        ({"guard_override_score": 0.0}, "guard_override_score"),
+                                       ({"guard_max_depth_shift": -0.1}, "guard_max_depth_shift"),
+                                       ({"guard_depth_shift_min_score": 1.5}, "guard_depth_shift_min_score"),
                                        ({"select_margin": -0.1}, "select_margin"), ({"min_score": 1.5}, "min_score"), ({"passes": 0}, "passes"),
                                        ({"polish_initial_min_move": -1.0}, "polish_initial_min_move"),
                                        ({"repass_min_move": -0.1}, "repass_min_move"),
@@ -194,8 +196,22 @@ def test_rotated_starts_are_rigid_rotations_about_the_object_origin():
     assert len({np.round(H, 9).tobytes() for H in starts}) == 6
 
 
+def test_shifted_starts_are_translations_along_the_camera_axes():
+    from scflow2.refine.hypotheses import shifted_starts
+
+    T = make_pose(np.eye(3), np.array([0.02, -0.01, 0.6]))
+    starts = shifted_starts(T, 0.03, "xyz")
+    assert len(starts) == 6 and len(shifted_starts(T, 0.03)) == 4  # default axes "xy"
+    for k, H in enumerate(starts):
+        np.testing.assert_array_equal(H[:3, :3], T[:3, :3])
+        expect = T[:3, 3].copy()
+        expect[k // 2] += (-1.0, 1.0)[k % 2] * 0.03
+        np.testing.assert_allclose(H[:3, 3], expect)
+
+
 @pytest.mark.parametrize("kw, match", [({"below": 1.5}, "below"), ({"accept_min": -0.1}, "accept_min"),
-                                       ({"angle_deg": 0.0}, "angle_deg"), ({"passes": 0}, "passes")])
+                                       ({"angle_deg": 0.0}, "angle_deg"), ({"passes": 0}, "passes"),
+                                       ({"shift_diameters": -0.5}, "shift_diameters"), ({"shift_axes": "xw"}, "shift_axes")])
 def test_hypothesis_config_is_validated(kw, match):
     from scflow2 import HypothesisConfig
 
@@ -250,6 +266,73 @@ def test_hypotheses_rescue_a_wrong_basin(frame):
         if seed == 17:  # (the gauss_newton model solves every 35 deg start of seeds 0-19 without it)
             assert b.chosen == "hypothesis" and ok_on[-1] and not ok_off[-1]
     assert all(on_ or not off_ for on_, off_ in zip(ok_on, ok_off)) and sum(ok_on) > sum(ok_off)
+
+
+def test_hypotheses_after_guard_rescue_a_pose_the_guard_rejected(frame, monkeypatch):
+    """The guard made to reject the network's own pose only (not the rescue's ends): without
+    after_guard the result is DIVERGED and the rescue never runs; with it the rescue runs from
+    the initial pose, and a rescued pose comes back with status OK and a score >= accept_min."""
+    from scflow2 import HypothesisConfig
+    from scflow2.geometry import perturb_pose
+
+    T0 = perturb_pose(frame.T_gt, 30.0, 0.02, np.random.default_rng(5))
+    d = scflow2.default_model_dir()
+    out = {}
+    for after in (False, True):
+        ref = PoseRefiner.from_onnx(d, config=RefinerConfig(register=RegisterConfig(enabled=False),  # (it solves this start)
+                                                            hypotheses=HypothesisConfig(after_guard=after, shift_diameters=0.3)))
+        guard, calls = ref._guard, []
+
+        def first_rejected(P0, P, diameter, status, confidence=None, guard=guard, calls=calls):
+            calls.append(1)
+            return (P0.copy(), Status.DIVERGED, "moved") if len(calls) == 1 else guard(P0, P, diameter, status, confidence)
+
+        monkeypatch.setattr(ref, "_guard", first_rejected)
+        out[after] = ref.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0)
+        assert len(calls) == (1 + 10 if after else 1)  # 6 rotated + 4 shifted starts guarded
+    off, on = out[False], out[True]
+    assert off.status is Status.DIVERGED and "hypotheses_network_ms" not in off.timings_ms
+    assert on.timings_ms["hypotheses_network_ms"] > 0
+    assert on.chosen == "hypothesis" and on.status is Status.OK and on.score >= 0.7 and not on.message
+    err = lambda T: np.linalg.norm(T[:3, 3] - frame.T_gt[:3, 3])  # noqa: E731
+    assert err(on.pose) < 0.3 * err(T0)
+
+
+def test_guard_along_the_viewing_ray_allows_a_share_of_the_distance():
+    """A 50 mm object at 0.8 m: a 100 mm move along the viewing ray passes the guard (0.2 x 0.8 m
+    = 160 mm allowed), the same move across the ray, or 200 mm along it, does not; with
+    guard_max_depth_shift 0 the guard is the old sphere of one diameter."""
+    ref = PoseRefiner.from_onnx(scflow2.default_model_dir())
+    sphere = PoseRefiner.from_onnx(scflow2.default_model_dir(), config=RefinerConfig(guard_max_depth_shift=0.0))
+    c0 = np.array([0.1, -0.05, 0.8])
+    ray, across = c0 / np.linalg.norm(c0), np.cross(c0, [0.0, 0.0, 1.0])
+    P0 = make_pose(np.eye(3), c0)
+    moved = lambda v: make_pose(np.eye(3), c0 + v)  # noqa: E731
+    assert ref._guard(P0, moved(0.1 * ray), 0.05, Status.OK)[2] == ""
+    assert ref._guard(P0, moved(-0.1 * ray), 0.05, Status.OK)[2] == ""
+    assert ref._shift_ratio(P0, moved(0.1 * ray), 0.05, sphere=True) == pytest.approx(2.0)
+    for v in (0.1 * across / np.linalg.norm(across), 0.2 * ray):
+        assert ref._guard(P0, moved(v), 0.05, Status.OK)[1:] == (Status.DIVERGED, "moved")
+    assert sphere._guard(P0, moved(0.1 * ray), 0.05, Status.OK)[2] == "moved"
+    assert sphere._guard(P0, moved(0.04 * ray), 0.05, Status.OK)[2] == ""
+
+
+def test_a_proposal_below_its_floor_is_not_returned(frame):
+    """_select's proposal floor (guard_depth_shift_min_score for a far depth move): the network's
+    good pose with floor 0 is returned; with a floor no pose reaches, neither it nor its polish
+    is, and the input's best version comes back."""
+    from scflow2.geometry import perturb_pose
+
+    ref = PoseRefiner.from_onnx(scflow2.default_model_dir())
+    pm, c = ref.prepare_mesh(frame.mesh).centred
+    C = make_pose(np.eye(3), c)
+    P0 = perturb_pose(frame.T_gt, 30.0, 0.02, np.random.default_rng(1)) @ C  # (its polish cannot get there)
+    Pg = frame.T_gt @ C
+    p = ref._prepare(frame.rgb, frame.depth, frame.K, pm, P0)
+    free = ref._select(pm, p, P0, [("network", Pg, 0.0)], Status.OK)
+    barred = ref._select(pm, p, P0, [("network", Pg, 1.01)], Status.OK)
+    assert free[2] in ("network", "polished") and free[1] > 0.7
+    assert barred[2] in ("initial", "polished initial") and barred[1] < free[1]
 
 
 def test_min_score_keeps_the_input_when_the_depth_supports_no_candidate(frame):

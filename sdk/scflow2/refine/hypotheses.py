@@ -1,5 +1,6 @@
 """Multi-start rescue: when the selected pose still agrees poorly with the depth, restart the
-network from that pose rotated about the object's centre and keep whichever scores best.
+network from that pose rotated about the object's centre, and moved across the viewing
+direction, and keep whichever scores best.
 
 Why: on novel meshes with the paper's training jitter, the refined poses that miss ADD < 0.1 d
 are mostly a wrong rotation basin (10 of 12 were 19-43 deg off) whose depth score is below the
@@ -29,7 +30,11 @@ class HypothesisConfig:
     another wrong basin as often as the right one; angle_deg: the rotation of each start;
     axes: the camera axes to rotate about ("x", "y": out of plane, "z": in plane), two starts
     each; iterations: network iterations from each start (None: the refine call's); passes:
-    network passes from each start (each re-crops and re-renders, as RefinerConfig.passes)."""
+    network passes from each start (each re-crops and re-renders, as RefinerConfig.passes);
+    shift_diameters: also start from the pose moved by -/+ this x the diameter along each of
+    the camera's axes in shift_axes (two starts each; 0: no shifted starts); after_guard: also
+    rescue an object whose network pose the divergence guard rejected (status DIVERGED; a
+    rescued pose then returns status OK)."""
 
     enabled: bool = True
     below: float = 0.7
@@ -38,6 +43,18 @@ class HypothesisConfig:
     axes: str = "xyz"
     iterations: int | None = None
     passes: int = 1
+    # shifted starts and the rescue after the guard, session 11 (tuning seeds 0 / 3, 64 frames,
+    # `benchmarks/refiner_variants.py`; "ell" = the guard's depth ellipsoid alone): paper jitter
+    # ADD < 0.1 d 93.8 / 84.4 % -> 93.8 / 85.9 %, AR 96.8 / 90.3 -> 96.8 / 91.5; noise sweep AR L30
+    # 94.7 / 88.6 -> 94.7 / 92.3, L50 67.9 / 69.9 -> 71.7 / 72.1, degraded unchanged, L10 equal.
+    # Either alone gained at most half of that (the frames it adds are mostly small objects whose
+    # crop, made at the initial pose, cuts off part of the object: the network diverges, the guard
+    # fires, and only a shifted start sees the whole object). Also tried, not adopted: two more
+    # starts moved along the viewing ray by -/+ 12 % of the distance: seeds 0 / 3 unchanged,
+    # seed 4 (128 frames) 83.6 -> 84.4 % (one frame)
+    shift_diameters: float = 0.5
+    shift_axes: str = "xy"
+    after_guard: bool = True
 
     def __post_init__(self):
         if not 0.0 <= self.below <= 1.0:
@@ -52,6 +69,10 @@ class HypothesisConfig:
             raise InputError(f"HypothesisConfig.iterations must be None or an int in [1, 32], got {self.iterations!r}.")
         if not (isinstance(self.passes, int) and 1 <= self.passes <= 4):
             raise InputError(f"HypothesisConfig.passes must be an int in [1, 4], got {self.passes!r}.")
+        if not 0.0 <= self.shift_diameters <= 2.0:
+            raise InputError(f"HypothesisConfig.shift_diameters must be in [0, 2] (x the diameter), got {self.shift_diameters}.")
+        if not self.shift_axes or set(self.shift_axes) - set("xyz") or len(set(self.shift_axes)) != len(self.shift_axes):
+            raise InputError(f"HypothesisConfig.shift_axes must be distinct letters of 'xyz', got {self.shift_axes!r}.")
 
 
 def rotated_starts(T_cam_obj: np.ndarray, angle_deg: float, axes: str = "xyz") -> list[np.ndarray]:
@@ -63,5 +84,18 @@ def rotated_starts(T_cam_obj: np.ndarray, angle_deg: float, axes: str = "xyz") -
         for sign in (-1.0, 1.0):
             H = T.copy()
             H[:3, :3] = so3_exp(np.eye(3)[axis] * sign * np.deg2rad(angle_deg)) @ T[:3, :3]
+            out.append(H)
+    return out
+
+
+def shifted_starts(T_cam_obj: np.ndarray, shift_m: float, axes: str = "xy") -> list[np.ndarray]:
+    """(4, 4) T_cam_obj -> 2 len(axes) poses: T moved by -shift_m and +shift_m (metres) along
+    each of the camera's axes (letters of "xyz"); the rotation is kept."""
+    T = np.asarray(T_cam_obj, np.float64)
+    out = []
+    for axis in ("xyz".index(a) for a in axes):
+        for sign in (-1.0, 1.0):
+            H = T.copy()
+            H[axis, 3] += sign * shift_m
             out.append(H)
     return out

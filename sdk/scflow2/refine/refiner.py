@@ -23,7 +23,7 @@ from ..render import Light, PreparedMesh, RenderResult, render, render_strided, 
 from ..validate import check_depth, check_in_front, check_K, check_pose, check_rgb
 from .crop import crop_box_from_pose, warp_depth, warp_rgb
 from .graphs import Graphs
-from .hypotheses import HypothesisConfig, rotated_starts
+from .hypotheses import HypothesisConfig, rotated_starts, shifted_starts
 from .induced_flow import pose_induced_flow, reference_projection
 from .inputs import crop_inputs, grid_depth_from_crop
 from .manifest import load_manifest
@@ -118,6 +118,15 @@ class RefinerConfig:
     polish_initial_min_move: float = 0.05
     guard: bool = True  # keep the initial pose when the refined one is implausible
     guard_max_shift_diameters: float = 1.0  # moved further than this x the object diameter
+    # ... except along the viewing ray of the initial pose's centre, where the guard allows
+    # max(guard_max_shift_diameters x diameter, this x the initial distance): an estimator's depth
+    # error grows with distance, not with the object's size (the allowed region is an ellipsoid
+    # about the initial centre; 0: a sphere of guard_max_shift_diameters, as before session 11) ...
+    guard_max_depth_shift: float = 0.2
+    # ... and a network pose outside that sphere (inside the ellipsoid) is returned, itself or
+    # its polish, only if it scores at least this (a far move the depth merely half supports is
+    # as often a wrong surface as the object)
+    guard_depth_shift_min_score: float = 0.6
     guard_max_rotation_deg: float = 90.0
     # network confidence (mean GN weight, last iteration) below this: diverged. None = the model's
     # own calibrated value (manifest "calibration": {"guard_min_confidence": ...}, written by
@@ -147,6 +156,10 @@ class RefinerConfig:
             raise InputError(f"RefinerConfig.iterations must be None or an int in [0, {MAX_ITERATIONS}], got {self.iterations!r}.")
         if self.guard_max_shift_diameters <= 0 or self.guard_max_rotation_deg <= 0:
             raise InputError("RefinerConfig guard thresholds must be positive.")
+        if not 0.0 <= self.guard_depth_shift_min_score <= 1.0:
+            raise InputError(f"RefinerConfig.guard_depth_shift_min_score must be a score in [0, 1], got {self.guard_depth_shift_min_score}.")
+        if not 0.0 <= self.guard_max_depth_shift <= 1.0:
+            raise InputError(f"RefinerConfig.guard_max_depth_shift must be in [0, 1] (x the initial distance), got {self.guard_max_depth_shift}.")
         if not 0.0 <= self.polish_tolerance <= 1.0:
             raise InputError(f"RefinerConfig.polish_tolerance must be in [0, 1] (score units), got {self.polish_tolerance}.")
         if not self.repass_min_move >= 0.0:
@@ -308,7 +321,9 @@ class PoseRefiner:
             pose, status, why = self._guard(P0s[i], trajectories[i][-1], prepared_meshes[i].diameter, p.status, conf)
             if why in ("rotated", "confidence") and self._depth_supports(prepared_meshes[i], p, trajectories[i][-1]):
                 pose, status = trajectories[i][-1].copy(), p.status
-            picks.append((status, *self._select(prepared_meshes[i], p, P0s[i], [("network", pose)], status)))
+            far = status is Status.OK and self._shift_ratio(P0s[i], pose, prepared_meshes[i].diameter, sphere=True) > 1.0
+            floor = self.config.guard_depth_shift_min_score if far else 0.0  # (see guard_max_depth_shift)
+            picks.append((status, *self._select(prepared_meshes[i], p, P0s[i], [("network", pose, floor)], status)))
         if n_iter:
             self._hypotheses(rgb, depth, K, prepared_meshes, preps, P0s, picks, n_iter)
         results = []
@@ -323,10 +338,11 @@ class PoseRefiner:
                                         chosen, timings, message, confidences[i][-1] if confidences[i] else None))
         return results
 
-    def _select(self, mesh: PreparedMesh, p: _Prepared, P0: np.ndarray, proposals: list[tuple[str, np.ndarray]],
+    def _select(self, mesh: PreparedMesh, p: _Prepared, P0: np.ndarray, proposals: list[tuple],
                 status: Status):
-        """Section 2, step 7: score the initial pose and the proposals ((name, pose): the
-        network's pose, or the rescue's results) against the observed depth in p's crop, polish
+        """Section 2, step 7: score the initial pose and the proposals ((name, pose) or (name,
+        pose, floor): the network's pose, or the rescue's results; a proposal, or its polish, is
+        returned only if it scores >= its floor) against the observed depth in p's crop, polish
         the best; if the best score is still below config.register.rescue_below, register the
         best pose by nearest-neighbour ICP (register.py; its result is a candidate only if it
         scores >= config.register.accept_min); return the best-scoring candidate
@@ -344,10 +360,11 @@ class PoseRefiner:
             scorable = status not in (Status.OUT_OF_IMAGE, Status.INVALID_POSE)
             score = pose_score(mesh, p.K_crop, P_net, p.depth_crop, stride=s).score if scorable else 0.0
             return P_net, score, "network" if status is Status.OK else "initial", {"select_ms": (time.perf_counter() - t0) * 1e3}
-        names, cands, renders = ["initial"], [P0], [subsample(p.ren, s)]
+        names, cands, renders, floors = ["initial"], [P0], [subsample(p.ren, s)], [0.0]
         if status is not Status.DIVERGED:  # (the guard already reverted to P0)
-            for name, T in proposals:
-                names, cands, renders = names + [name], cands + [T], renders + [render_strided(mesh, p.K_crop, T, shape, s)]
+            for name, T, *floor in proposals:
+                names, cands, floors = names + [name], cands + [T], floors + [floor[0] if floor else 0.0]
+                renders.append(render_strided(mesh, p.K_crop, T, shape, s))
         scores = [pose_score(mesh, p.K_crop, T, p.depth_crop, stride=s, ren=r).score for T, r in zip(cands, renders)]
 
         def add(name: str, T: np.ndarray, base: int, tolerance: float = 0.0, floor: float = 0.0) -> None:
@@ -360,6 +377,7 @@ class PoseRefiner:
                 cands.append(T)
                 renders.append(ren)
                 scores.append(sc)
+                floors.append(floors[base])
 
         j = int(np.argmax(scores))
         t1 = time.perf_counter()
@@ -380,7 +398,7 @@ class PoseRefiner:
             reg = register_pose(mesh, p.K_crop, cands[j], p.depth_crop, reg_cfg, ren=renders[j])
             if reg.status is PolishStatus.OK:
                 add("registered", reg.pose, j, floor=reg_cfg.accept_min)
-            j = int(np.argmax(scores))
+        j = int(np.argmax([sc if sc >= fl else -np.inf for sc, fl in zip(scores, floors)]))
         i_in = names.index("polished initial") if "polished initial" in names else 0  # the input's best version
         if j != i_in and scores[j] < scores[i_in] + self.config.select_margin:
             j = i_in  # not clearly better than the input (or its polish): keep that
@@ -403,20 +421,35 @@ class PoseRefiner:
     def _guard(self, P0: np.ndarray, P: np.ndarray, diameter: float, status: Status,
                confidence: float | None = None) -> tuple[np.ndarray, Status, str]:
         """Divergence guard: a non-finite pose is never returned; with config.guard, neither is
-        one that moved further than the object's size, rotated implausibly far, or that the
+        one that moved further than the object's size (along the viewing ray: or a share of the
+        distance, config.guard_max_depth_shift), rotated implausibly far, or that the
         network itself was not confident of (confidence < self.min_confidence: the config's value or
         the model's calibrated one). -> (pose, status, why: "" or "non-finite", "moved",
         "rotated", "confidence")."""
         if not np.all(np.isfinite(P)):
             return P0.copy(), Status.DIVERGED, "non-finite"
         if self.config.guard and status in (Status.OK, Status.NO_DEPTH):
-            if np.linalg.norm(P[:3, 3] - P0[:3, 3]) > self.config.guard_max_shift_diameters * diameter:
+            if self._shift_ratio(P0, P, diameter) > 1.0:
                 return P0.copy(), Status.DIVERGED, "moved"
             if rotation_angle_deg(P[:3, :3] @ P0[:3, :3].T) > self.config.guard_max_rotation_deg:
                 return P0.copy(), Status.DIVERGED, "rotated"
             if confidence is not None and confidence < self.min_confidence:
                 return P0.copy(), Status.DIVERGED, "confidence"
         return P.copy(), status, ""
+
+    def _shift_ratio(self, P0: np.ndarray, P: np.ndarray, diameter: float, sphere: bool = False) -> float:
+        """The guard's measure of P's move from P0: 1 on the boundary of the allowed ellipsoid
+        about P0's centre (semi-axes guard_max_shift_diameters x diameter across the viewing ray,
+        the larger of that and guard_max_depth_shift x the distance along it; sphere: of the
+        sphere guard_max_shift_diameters x diameter instead)."""
+        cfg, c0 = self.config, P0[:3, 3]
+        ray = c0 / max(np.linalg.norm(c0), 1e-9)
+        shift = P[:3, 3] - c0
+        along = float(shift @ ray)
+        across = float(np.linalg.norm(shift - along * ray))
+        reach = cfg.guard_max_shift_diameters * diameter
+        reach_along = reach if sphere else max(reach, cfg.guard_max_depth_shift * float(np.linalg.norm(c0)))
+        return float(np.hypot(across / reach, along / reach_along))
 
     def _depth_supports(self, mesh: PreparedMesh, p: _Prepared, P: np.ndarray) -> bool:
         """config.guard_override_score: does the observed depth support a pose the guard rejected
@@ -453,17 +486,20 @@ class PoseRefiner:
     def _hypotheses(self, rgb, depth, K, meshes: list[PreparedMesh], preps: list[_Prepared], P0s: list[np.ndarray],
                     picks: list[tuple], n_iter: int) -> None:
         """Multi-start rescue (hypotheses.py): for each object whose selected pose scores below
-        config.hypotheses.below, run the network from that pose rotated 2-6 ways (batched over all
-        such objects), guard each end pose, and select again among the selected pose and
+        config.hypotheses.below (with after_guard: also one whose network pose the guard
+        rejected), run the network from that pose rotated 2-6 ways and shifted 0-6 ways (batched
+        over all such objects), guard each end pose, and select again among the selected pose and
         those ends (in the object's first crop, margin against the initial pose as always).
         Updates picks in place."""
         cfg = self.config.hypotheses
-        rescue = [i for i, (status, _, score, _, _) in enumerate(picks)
-                  if cfg.enabled and self.config.select_by_score and status is Status.OK and score < cfg.below]
+        rescue = [i for i, (status, _, score, _, _) in enumerate(picks) if cfg.enabled and self.config.select_by_score
+                  and (status is Status.OK or (status is Status.DIVERGED and cfg.after_guard)) and score < cfg.below]
         if not rescue:
             return
         t0 = time.perf_counter()
-        starts = [(i, H) for i in rescue for H in rotated_starts(picks[i][1], cfg.angle_deg, cfg.axes)]
+        starts = [(i, H) for i in rescue for H in rotated_starts(picks[i][1], cfg.angle_deg, cfg.axes)
+                  + (shifted_starts(picks[i][1], cfg.shift_diameters * meshes[i].diameter, cfg.shift_axes)
+                     if cfg.shift_diameters else [])]
         h_preps = [self._prepare(rgb, depth, K, meshes[i], H) for i, H in starts]
         ends, confs = self._network(rgb, depth, K, [meshes[i] for i, _ in starts], h_preps,
                                     cfg.iterations if cfg.iterations is not None else n_iter, cfg.passes, _new_stage())
@@ -476,12 +512,14 @@ class PoseRefiner:
                     props[i].append(("hypothesis", end))
         for i in rescue:
             status, pose, _, chosen, t_sel = picks[i]
-            new, new_score, new_chosen, t_h = self._select(meshes[i], preps[i], P0s[i], props[i], status)
+            # (after the guard fired, the starts' guarded ends are candidates as for a refined pose)
+            new, new_score, new_chosen, t_h = self._select(meshes[i], preps[i], P0s[i], props[i], Status.OK)
             # the rescue's pose (a hypothesis, perhaps polished) must score >= accept_min and beat
             # the first pick by the margin the first pick had to beat the initial pose by
             score = picks[i][2]
             if new_chosen != "initial" and new_score >= max(cfg.accept_min, score + self.config.select_margin):
                 pose, score, chosen = new, new_score, "hypothesis" if not np.array_equal(new, pose) else chosen
+                status = Status.OK if chosen == "hypothesis" else status
             picks[i] = (status, pose, score, chosen, {**t_sel, "hypotheses_network_ms": (t1 - t0) * 1e3,
                                                       **{f"hypotheses_{k}": v for k, v in t_h.items()}})
 
