@@ -98,3 +98,19 @@ def test_evaluate_symmetric_reports_add_s_for_symmetric_meshes(trained, tmp_path
     line = capsys.readouterr().out.strip().splitlines()[-1]
     m = re.search(r"ADD<0.1d [\d.]+ -> ([\d.]+) %.*ADD\(-S\)<0.1d [\d.]+ -> ([\d.]+) % \((\d+) of 8 samples symmetric", line)
     assert m and float(m.group(2)) >= float(m.group(1)) and 0 <= int(m.group(3)) <= 8
+
+
+def test_evaluate_by_size_splits_the_samples_by_diameter(trained, tmp_path, capsys):
+    """--by-size EDGES: one line per diameter bin, whose counts add up to --n; bad edges fail."""
+    import re
+
+    import pytest
+
+    from scflow2_training.evaluate import main
+
+    main([str(CHECKPOINT), "--n", "8", "--zoo", "200", "--registry-cache", str(tmp_path / "none"), "--by-size", "100", "200"])
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.strip().startswith("diameter")]
+    ranges = [re.search(r"diameter (\S+) mm: n (\d+)", ln).groups() for ln in lines]
+    assert [r for r, _ in ranges] == ["0-100", "100-200", "200-inf"] and sum(int(k) for _, k in ranges) == 8
+    with pytest.raises(SystemExit):
+        main([str(CHECKPOINT), "--n", "8", "--by-size", "200", "100"])

@@ -44,9 +44,12 @@ def sample_meshes(val_zoo, n: int) -> list:
 
 @torch.no_grad()
 def validate(model, val_zoo, scfg: SampleConfig, n: int = 64, iters: int = 4, device="cpu",
-             symmetric: np.ndarray | None = None) -> dict:
+             symmetric: np.ndarray | None = None, size_edges_m: tuple[float, ...] | None = None) -> dict:
     """symmetric: (n,) bool, whether each sample's mesh is symmetric (bench/symmetry.py); given,
-    the result also has "recall_s" / "recall_s_init": ADD(-S) < 0.1 d (ADD-S for the symmetric)."""
+    the result also has "recall_s" / "recall_s_init": ADD(-S) < 0.1 d (ADD-S for the symmetric).
+    size_edges_m: diameter bin edges (metres, increasing); given, the result also has "by_size":
+    one dict per bin (below the first edge, between edges, above the last) with its "range_mm",
+    "n", "add_mm" (median), "recall" (and "recall_s" with symmetric)."""
     was_training = model.training
     model.eval()
     init, ref, diam, init_s, ref_s = [], [], [], [], []
@@ -72,6 +75,17 @@ def validate(model, val_zoo, scfg: SampleConfig, n: int = 64, iters: int = 4, de
         e1 = np.where(sym, torch.cat(ref_s).numpy(), ref)
         out.update(recall_s_init=float(np.mean(e0 < 0.1 * diam)), recall_s=float(np.mean(e1 < 0.1 * diam)),
                    n_symmetric=int(sym.sum()), recall_nonsym=float(np.mean((ref < 0.1 * diam)[~sym])) if (~sym).any() else None)
+    if size_edges_m is not None:
+        edges = [0.0, *size_edges_m, np.inf]
+        out["by_size"] = []
+        for lo, hi in zip(edges[:-1], edges[1:]):
+            sel = (diam >= lo) & (diam < hi)
+            row = {"range_mm": (lo * 1000, hi * 1000), "n": int(sel.sum()),
+                   "add_mm": float(np.median(ref[sel]) * 1000) if sel.any() else None,
+                   "recall": float(np.mean(ref[sel] < 0.1 * diam[sel])) if sel.any() else None}
+            if symmetric is not None:
+                row["recall_s"] = float(np.mean(e1[sel] < 0.1 * diam[sel])) if sel.any() else None
+            out["by_size"].append(row)
     return out
 
 
@@ -101,7 +115,12 @@ def main(argv=None) -> None:
     p.add_argument("--symmetric", action="store_true",
                    help="also ADD(-S) < 0.1 d: ADD-S for the samples whose mesh has a symmetry (bench/symmetry.py; "
                         "~1-3 s per new mesh, kept in cache/symmetries)")
+    p.add_argument("--by-size", nargs="*", type=float, default=None, metavar="MM",
+                   help="also per object size: diameter bin edges in mm (default with no value: 80 150 250)")
     args = p.parse_args(argv)
+    edges = None if args.by_size is None else tuple(x / 1000 for x in (args.by_size or (80.0, 150.0, 250.0)))
+    if edges is not None and (any(e <= 0 for e in edges) or list(edges) != sorted(set(edges))):
+        p.error(f"--by-size edges must be positive and increasing (mm), got {args.by_size}")
     torch.set_num_threads(1)
     _, val_zoo = build_zoo(args.zoo, 0, args.registry_cache)
     symmetric = _symmetric_samples(val_zoo, args.n) if args.symmetric else None
@@ -111,11 +130,17 @@ def main(argv=None) -> None:
         model = SCFlow2Lite(cfg)
         model.load_state_dict(ckpt["model"])
         scfg = replace(SampleConfig(), crop_size=cfg.crop_size, stride=cfg.stride)
-        v = validate(model, val_zoo, scfg, n=args.n, iters=args.iters or cfg.test_iters, symmetric=symmetric)
+        v = validate(model, val_zoo, scfg, n=args.n, iters=args.iters or cfg.test_iters, symmetric=symmetric,
+                     size_edges_m=edges)
         print(f"{path} (step {ckpt.get('step')}, {cfg.pose_update.value}): median ADD {v['add_init_mm']:.2f} -> {v['add_mm']:.2f} mm, "
               f"ADD<0.1d {100 * v['recall_init']:.1f} -> {100 * v['recall']:.1f} %, improved {100 * v['improved']:.1f} %"
               + (f"; ADD(-S)<0.1d {100 * v['recall_s_init']:.1f} -> {100 * v['recall_s']:.1f} % ({v['n_symmetric']} of "
                  f"{args.n} samples symmetric; ADD<0.1d on the others {_pct(v['recall_nonsym'])})" if symmetric is not None else ""))
+        for row in v.get("by_size", []):
+            lo, hi = row["range_mm"]
+            add = "-" if row["add_mm"] is None else f"{row['add_mm']:.2f} mm"
+            print(f"  diameter {lo:.0f}-{hi:.0f} mm: n {row['n']}, median ADD {add}, ADD<0.1d {_pct(row['recall'])}"
+                  + (f", ADD(-S)<0.1d {_pct(row['recall_s'])}" if "recall_s" in row else ""))
 
 
 def _pct(x: float | None) -> str:
