@@ -111,6 +111,10 @@ def test_paper_jitter_mode(tmp_path):
     assert 5.0 < a0["median_add_mm"] < 200.0 and a1["degraded"] == 0.0
     md = (tmp_path / "paper_jitter.md").read_text()
     assert "| initial |" in md and "| copy |" in md and "N(0, 15 deg)" in md
+    # the size table: one row per diameter bin plus "all", whose n is every instance
+    size_rows = [ln for ln in md.splitlines() if ln.startswith("| all |")
+                 or (ln.startswith("| ") and ln.split("|")[1].strip().endswith(" mm"))]
+    assert len(size_rows) == 5 and size_rows[-1].startswith("| all | 3 |")
     again = bn.main(["--paper-jitter", "--n", "3", "--methods", "initial", "--out", str(tmp_path), "--no-progress"])
     assert again["aggregates"]["initial"]["median_add_mm"] == a0["median_add_mm"]
 

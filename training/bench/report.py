@@ -10,6 +10,8 @@ import shlex
 from pathlib import Path
 from typing import Sequence
 
+import numpy as np
+
 from scflow2.refine.refiner import CHOSEN
 
 from .protocol import LEVELS, LMO_SYMMETRIC, N_MODEL_POINTS, PAPER_INIT_AR, PAPER_REFINED_AR, PROTOCOL_CHECK_AR
@@ -229,6 +231,25 @@ def bop_markdown(res: dict, lmo: bool = False) -> str:
     return "\n".join(L) + "\n"
 
 
+def size_table(instances: Sequence[dict], methods: Sequence[str], edges_m: Sequence[float] = (0.08, 0.15, 0.25)) -> list[str]:
+    """Markdown rows: per method (columns) and diameter bin (rows, then "all"), the share of
+    instances with ADD < 0.1 d and with ADD(-S) < 0.1 d, as "ADD / ADD(-S)" in %, and the bin's n."""
+    bounds = [0.0, *edges_m, float("inf")]
+    bins = [(f"{lo * 1000:.0f}-{hi * 1000:.0f} mm" if np.isfinite(hi) else f">= {lo * 1000:.0f} mm", lo, hi)
+            for lo, hi in zip(bounds[:-1], bounds[1:])] + [("all", 0.0, float("inf"))]
+    rows = ["| diameter | n | " + " | ".join(methods) + " |", "|---|---|" + "---|" * len(methods)]
+    for label, lo, hi in bins:
+        cells = []
+        for m in methods:
+            sel = [r for r in instances if r["method"] == m and lo <= r["diameter"] < hi]
+            cells.append("-" if not sel else "{:.1f} / {:.1f}".format(
+                100 * np.mean([r["add_m"] < 0.1 * r["diameter"] for r in sel]),
+                100 * np.mean([r["add_s_m"] < 0.1 * r["diameter"] for r in sel])))
+        n = sum(1 for r in instances if r["method"] == methods[0] and lo <= r["diameter"] < hi) if methods else 0
+        rows.append(f"| {label} | {n} | " + " | ".join(cells) + " |")
+    return rows
+
+
 def write_paper_jitter_report(out: Path, res: dict, meta: dict) -> None:
     """paper_jitter.md / .json: every method from initial poses drawn like the paper's
     training jitter (the validation protocol of training, on full frames through the SDK)."""
@@ -245,5 +266,7 @@ def write_paper_jitter_report(out: Path, res: dict, meta: dict) -> None:
     for name, r in res.get("selection", {}).items():
         lines += ["", f"`{name}` returned (share of instances): " + ", ".join(f"{k} {v:.2f}" for k, v in r.items() if k != "guard")
                   + f"; the divergence guard fired on {r['guard']:.2f}"]
+    lines += ["", "By object size (diameter), ADD < 0.1 d / ADD(-S) < 0.1 d in %, plain ADD for every instance first:", "",
+              *size_table(res["instances"], list(res["aggregates"]))]
     (out / "paper_jitter.md").write_text("\n".join(lines) + "\n")
     (out / "paper_jitter.json").write_text(json.dumps({"meta": meta, **res}, indent=1, default=float))
