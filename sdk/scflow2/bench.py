@@ -104,8 +104,8 @@ def bench_refine(model_dir=None, repeats: int = 20, iterations: int = 8, setting
 
 def _bench_rescue(ref, f, iterations: int, repeats: int) -> dict:
     """Cost of the multi-start rescue where it runs: refine from 45 deg / 20 mm off (a start
-    whose first pick scores below HypothesisConfig.below for the bundled model, step 30544;
-    test_hypotheses_rescue_a_wrong_basin), with and without the rescue."""
+    whose first pick scores below HypothesisConfig.below for the bundled models of steps 30544
+    and 37500; test_hypotheses_rescue_a_wrong_basin), with and without the rescue."""
     from dataclasses import replace
 
     from . import PoseRefiner
