@@ -10,20 +10,19 @@ start and result, with the ground truth's score in that crop.
 import sys, numpy as np, time
 from pathlib import Path
 from scflow2 import PoseRefiner
+from scflow2.metrics import add as add_m, adds
 from scflow2.geometry.se3 import make_pose
 from scflow2.refine.score import pose_score
 from scflow2.refine.crop import crop_box_from_pose, warp_depth
 from scflow2_training.bench.frames import make_frames, zoo_sources
 from scflow2_training.bench.sweep import PAPER_JITTER_TAG
 from scflow2_training.sample import SampleConfig, jitter_pose
-from scipy.spatial import cKDTree
 seed, n = int(sys.argv[1]), int(sys.argv[2]); only = [int(x) for x in sys.argv[3].split(",")]
 frames = make_frames(zoo_sources(registry_cache=Path("cache/meshes")), n, seed=seed, progress=False)
 ref = PoseRefiner.from_onnx("sdk/scflow2/models/default")
-def err(f, T):
-    P = f.points @ T[:3,:3].T + T[:3,3]; G = f.points @ f.T_gt[:3,:3].T + f.T_gt[:3,3]
-    a, s = np.linalg.norm(P-G,axis=1).mean(), cKDTree(P).query(G)[0].mean()
-    return (s if len(f.symmetries) > 1 else a) / f.diameter
+def err(f, T):  # ADD / d (ADD-S for symmetric meshes)
+    e = adds(f.points, T, f.T_gt) if len(f.symmetries) > 1 else add_m(f.points, T, f.T_gt)
+    return e / f.diameter
 for f in frames:
     if f.index not in only: continue
     T0 = jitter_pose(np.random.default_rng([seed, PAPER_JITTER_TAG, f.index]), f.T_gt, SampleConfig())

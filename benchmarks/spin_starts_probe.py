@@ -8,6 +8,7 @@ each result's ADD / d and score, next to the returned pose's and the ground trut
 import sys, numpy as np
 from pathlib import Path
 from scflow2 import PoseRefiner
+from scflow2.metrics import add as add_m
 from scflow2.geometry.se3 import make_pose, so3_exp
 from scflow2.refine.score import pose_score
 from scflow2_training.bench.frames import make_frames, zoo_sources
@@ -16,9 +17,9 @@ from scflow2_training.sample import SampleConfig, jitter_pose
 seed, n = int(sys.argv[1]), int(sys.argv[2]); only = [int(x) for x in sys.argv[3].split(",")] if len(sys.argv) > 3 else None
 frames = make_frames(zoo_sources(registry_cache=Path("cache/meshes")), n, seed=seed, progress=False)
 ref = PoseRefiner.from_onnx("sdk/scflow2/models/default")
-def add(f, T):
-    P = f.points @ T[:3,:3].T + T[:3,3]; G = f.points @ f.T_gt[:3,:3].T + f.T_gt[:3,3]
-    return np.linalg.norm(P-G,axis=1).mean() / f.diameter
+def add(f, T):  # ADD / d
+    e = add_m(f.points, T, f.T_gt)
+    return e / f.diameter
 for f in frames:
     if only and f.index not in only: continue
     T0 = jitter_pose(np.random.default_rng([seed, PAPER_JITTER_TAG, f.index]), f.T_gt, SampleConfig())

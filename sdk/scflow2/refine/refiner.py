@@ -344,8 +344,8 @@ class PoseRefiner:
         pose, floor): the network's pose, or the rescue's results; a proposal, or its polish, is
         returned only if it scores >= its floor) against the observed depth in p's crop, polish
         the best; if the best score is still below config.register.rescue_below, register the
-        best pose by nearest-neighbour ICP (register.py; its result is a candidate only if it
-        scores >= config.register.accept_min); return the best-scoring candidate
+        best pose by nearest-neighbour ICP (register.py; its result, too, is returned only if it
+        scores >= its floor, config.register.accept_min); return the best-scoring candidate
         (a refined candidate's polish replaces it when within config.polish_tolerance below it;
         ties keep the earlier one, so the initial pose wins a tie; a candidate that beats the
         initial pose by less than config.select_margin, or scores below config.min_score, does
@@ -370,14 +370,14 @@ class PoseRefiner:
         def add(name: str, T: np.ndarray, base: int, tolerance: float = 0.0, floor: float = 0.0) -> None:
             ren = render_strided(mesh, p.K_crop, T, shape, s)
             sc = pose_score(mesh, p.K_crop, T, p.depth_crop, stride=s, ren=ren).score
-            if sc > scores[base] - tolerance and sc >= floor:
+            if sc > scores[base] - tolerance:
                 if sc <= scores[base]:
                     scores[base] = -np.inf  # replaced by its refinement (within the tolerance)
                 names.append(name)
                 cands.append(T)
                 renders.append(ren)
                 scores.append(sc)
-                floors.append(floors[base])
+                floors.append(max(floor, floors[base]))  # returnable only at >= it (and its base's)
 
         j = int(np.argmax(scores))
         t1 = time.perf_counter()
