@@ -55,6 +55,7 @@ def test_one_uncroppable_object_does_not_stop_the_others(refiner, frame):
                                        ({"guard_override_score": 0.0}, "guard_override_score"),
                                        ({"guard_max_depth_shift": -0.1}, "guard_max_depth_shift"),
                                        ({"guard_depth_shift_min_score": 1.5}, "guard_depth_shift_min_score"),
+                                       ({"guard_far_shift_diameters": 0.0}, "guard_far_shift_diameters"),
                                        ({"select_margin": -0.1}, "select_margin"), ({"min_score": 1.5}, "min_score"), ({"passes": 0}, "passes"),
                                        ({"polish_initial_min_move": -1.0}, "polish_initial_min_move"),
                                        ({"repass_min_move": -0.1}, "repass_min_move"),
@@ -209,9 +210,56 @@ def test_shifted_starts_are_translations_along_the_camera_axes():
         np.testing.assert_allclose(H[:3, 3], expect)
 
 
+def test_turned_poses_turn_about_the_object_axis_through_its_centre():
+    from scflow2.geometry.se3 import rotation_angle_deg, se3_act, so3_exp
+    from scflow2.refine.hypotheses import turned_poses
+
+    T = make_pose(so3_exp([0.4, -0.2, 0.9]), np.array([0.02, -0.01, 0.6]))
+    centre, axis = np.array([0.01, 0.02, -0.03]), np.array([0.0, 0.6, 0.8])
+    minus, plus = turned_poses(T, centre, axis, 30.0)
+    for H, sign in ((minus, -1), (plus, 1)):
+        np.testing.assert_allclose(se3_act(H, centre[None]), se3_act(T, centre[None]), atol=1e-12)  # the centre stays
+        np.testing.assert_allclose(H[:3, :3] @ axis, T[:3, :3] @ axis, atol=1e-12)  # and so does the axis
+        assert rotation_angle_deg(H[:3, :3] @ T[:3, :3].T) == pytest.approx(30.0)
+    other = se3_act(plus, (centre + [0.05, 0, 0])[None])  # a point off the axis moves
+    assert not np.allclose(other, se3_act(T, (centre + [0.05, 0, 0])[None]))
+
+
+def test_turn_check_polishes_a_pose_turned_about_the_principal_axis(frame):
+    """A pose turned 25 deg about the mesh's principal axis from the truth, as the selected pick:
+    the turn check returns its turned polish ("turned", within 1 deg / 2 mm of the truth, a
+    higher score); with turn_deg 0, or for a pick scoring above turn_below, the pick stays."""
+    from scflow2 import HypothesisConfig
+    from scflow2.geometry.se3 import rotation_angle_deg
+    from scflow2.refine.hypotheses import turned_poses
+    from scflow2.refine.score import pose_score
+
+    d = scflow2.default_model_dir()
+    make = lambda **kw: PoseRefiner.from_onnx(d, config=RefinerConfig(hypotheses=HypothesisConfig(**kw)))  # noqa: E731
+    ref = make()
+    pm, c = ref.prepare_mesh(frame.mesh).centred
+    Pg = frame.T_gt @ make_pose(np.eye(3), c)
+    P = turned_poses(Pg, *pm.principal_axis, 25.0)[1]
+    p = ref._prepare(frame.rgb, frame.depth, frame.K, pm, P)
+    s = pose_score(pm, p.K_crop, P, p.depth_crop).score
+    for r, expect in ((ref, "turned"), (make(turn_deg=0.0), "network"), (make(turn_below=s), "network")):
+        picks = [(Status.OK, P, s, "network", {})]
+        r._turns([pm], [p], [P], picks)
+        status, Q, sq, chosen, t = picks[0]
+        assert chosen == expect and status is Status.OK
+        if expect == "turned":
+            assert sq >= s + 0.05 and t["turns_ms"] > 0
+            assert rotation_angle_deg(Q[:3, :3] @ Pg[:3, :3].T) < 1.0 and np.linalg.norm(Q[:3, 3] - Pg[:3, 3]) < 0.002
+        else:
+            np.testing.assert_array_equal(Q, P)
+            assert sq == s
+
+
 @pytest.mark.parametrize("kw, match", [({"below": 1.5}, "below"), ({"accept_min": -0.1}, "accept_min"),
                                        ({"angle_deg": 0.0}, "angle_deg"), ({"passes": 0}, "passes"),
-                                       ({"shift_diameters": -0.5}, "shift_diameters"), ({"shift_axes": "xw"}, "shift_axes")])
+                                       ({"shift_diameters": -0.5}, "shift_diameters"), ({"shift_axes": "xw"}, "shift_axes"),
+                                       ({"turn_deg": 120.0}, "turn_deg"), ({"turn_below": 1.5}, "turn_below"),
+                                       ({"turn_margin": -0.1}, "turn_margin")])
 def test_hypothesis_config_is_validated(kw, match):
     from scflow2 import HypothesisConfig
 
@@ -280,7 +328,8 @@ def test_hypotheses_after_guard_rescue_a_pose_the_guard_rejected(frame, monkeypa
     out = {}
     for after in (False, True):
         ref = PoseRefiner.from_onnx(d, config=RefinerConfig(register=RegisterConfig(enabled=False),  # (it solves this start)
-                                                            hypotheses=HypothesisConfig(after_guard=after, shift_diameters=0.3)))
+                                                            hypotheses=HypothesisConfig(after_guard=after, shift_diameters=0.3,
+                                                                                        turn_deg=0.0)))  # (its guard calls)
         guard, calls = ref._guard, []
 
         def first_rejected(P0, P, diameter, status, confidence=None, guard=guard, calls=calls):
@@ -300,10 +349,12 @@ def test_hypotheses_after_guard_rescue_a_pose_the_guard_rejected(frame, monkeypa
 
 def test_guard_along_the_viewing_ray_allows_a_share_of_the_distance():
     """A 50 mm object at 0.8 m: a 100 mm move along the viewing ray passes the guard (0.2 x 0.8 m
-    = 160 mm allowed), the same move across the ray, or 200 mm along it, does not; with
-    guard_max_depth_shift 0 the guard is the old sphere of one diameter."""
+    = 160 mm allowed), and a 60 mm one across it (1.5 d allowed); the 100 mm move across the ray,
+    or 200 mm along it, does not; with guard_max_depth_shift 0 and guard_far_shift_diameters 1
+    the guard is the old sphere of one diameter."""
     ref = PoseRefiner.from_onnx(scflow2.default_model_dir())
-    sphere = PoseRefiner.from_onnx(scflow2.default_model_dir(), config=RefinerConfig(guard_max_depth_shift=0.0))
+    sphere = PoseRefiner.from_onnx(scflow2.default_model_dir(),
+                                   config=RefinerConfig(guard_max_depth_shift=0.0, guard_far_shift_diameters=1.0))
     c0 = np.array([0.1, -0.05, 0.8])
     ray, across = c0 / np.linalg.norm(c0), np.cross(c0, [0.0, 0.0, 1.0])
     P0 = make_pose(np.eye(3), c0)
@@ -313,7 +364,12 @@ def test_guard_along_the_viewing_ray_allows_a_share_of_the_distance():
     assert ref._shift_ratio(P0, moved(0.1 * ray), 0.05, sphere=True) == pytest.approx(2.0)
     for v in (0.1 * across / np.linalg.norm(across), 0.2 * ray):
         assert ref._guard(P0, moved(v), 0.05, Status.OK)[1:] == (Status.DIVERGED, "moved")
+    side = across / np.linalg.norm(across)
+    assert ref._guard(P0, moved(0.06 * side), 0.05, Status.OK)[2] == ""
+    assert ref._shift_ratio(P0, moved(0.06 * side), 0.05) == pytest.approx(0.8)
+    assert ref._shift_ratio(P0, moved(0.06 * side), 0.05, sphere=True) == pytest.approx(1.2)  # (needs the floor)
     assert sphere._guard(P0, moved(0.1 * ray), 0.05, Status.OK)[2] == "moved"
+    assert sphere._guard(P0, moved(0.06 * side), 0.05, Status.OK)[2] == "moved"
     assert sphere._guard(P0, moved(0.04 * ray), 0.05, Status.OK)[2] == ""
 
 

@@ -117,6 +117,24 @@ def test_bvh_is_built_once(bumpy_mesh, K_vga):
     assert bumpy_mesh.embree is scene
 
 
+def test_principal_axis_of_a_turned_cylinder_and_of_surface_samples(bumpy_mesh):
+    """A cylinder 12 cm long, turned and moved: its principal axis is the turned z axis through
+    the moved centre; for the asymmetric blob, the centre and axis match 200k uniform surface
+    samples' mean and covariance eigenvector (the exact per-triangle moments)."""
+    R, t = so3_exp([0.3, -0.5, 0.2]), np.array([0.01, 0.02, -0.005])
+    cyl = trimesh.creation.cylinder(radius=0.03, height=0.12, sections=64)
+    cyl.apply_transform(make_pose(R, t))
+    centre, axis = PreparedMesh(cyl).principal_axis
+    np.testing.assert_allclose(centre, t, atol=1e-9)
+    assert abs(axis @ R[:, 2]) == pytest.approx(1.0, abs=1e-9)
+    centre, axis = bumpy_mesh.principal_axis
+    pts = trimesh.sample.sample_surface(bumpy_mesh.trimesh, 200_000, seed=0)[0]
+    np.testing.assert_allclose(centre, pts.mean(0), atol=3e-4)
+    ev, V = np.linalg.eigh(np.cov(pts.T))
+    expect = V[:, 2] if (ev[1] - ev[0]) / ev[1] < (ev[2] - ev[1]) / ev[2] else V[:, 0]
+    assert abs(axis @ expect) > 0.999 and np.linalg.norm(axis) == pytest.approx(1.0)
+
+
 @pytest.mark.parametrize(
     "mesh, match",
     [

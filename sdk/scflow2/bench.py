@@ -87,7 +87,7 @@ def bench_refine(model_dir=None, repeats: int = 20, iterations: int = 8, setting
     ref.refine(f.rgb, f.depth, f.K, f.mesh, f.T_init, iterations=iterations)  # warm-up
     runs = [ref.refine(f.rgb, f.depth, f.K, f.mesh, f.T_init, iterations=iterations).timings_ms for _ in range(repeats)]
     out = {"setting": setting, "threads": graphs.threads, "iterations": iterations,
-           "refine_ms": {k: float(np.median([r[k] for r in runs])) for k in runs[0]}}
+           "refine_ms": {k: float(np.median([r.get(k, 0.0) for r in runs])) for k in runs[0]}}  # (0: a stage that did not run)
     poses = [f.T_init] * 8
     ref.refine_many(f.rgb, f.depth, f.K, [f.mesh] * 8, poses, iterations=iterations)
     times = []

@@ -204,7 +204,7 @@ def build_methods(names: Sequence[str], model_dir: str | Path | None = None, ite
             out[n] = Scflow2Method(model_dir, iterations=0, config=RefinerConfig(register=RegisterConfig(enabled=False)))
         elif n == "polish+register":  # the refiner's classical stages alone: polish, then the NN-ICP rescue
             out[n] = Scflow2Method(model_dir, iterations=0)
-        elif n == "scflow2-no-rescue":  # the default pipeline without the multi-start rescue (hypotheses.py)
+        elif n == "scflow2-no-rescue":  # the default pipeline without the multi-start rescue and the turn check (hypotheses.py)
             out[n] = Scflow2Method(model_dir, iterations, config=RefinerConfig(hypotheses=HypothesisConfig(enabled=False)))
         elif n == "scflow2-2pass":  # two network passes (re-crop, re-render), then the depth stages
             out[n] = Scflow2Method(model_dir, iterations, config=RefinerConfig(passes=2))

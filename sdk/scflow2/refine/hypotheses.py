@@ -34,7 +34,10 @@ class HypothesisConfig:
     shift_diameters: also start from the pose moved by -/+ this x the diameter along each of
     the camera's axes in shift_axes (two starts each; 0: no shifted starts); after_guard: also
     rescue an object whose network pose the divergence guard rejected (status DIVERGED; a
-    rescued pose then returns status OK)."""
+    rescued pose then returns status OK); turn_deg: the turn check, last of all: polish the
+    pose turned -/+ this about the mesh's principal axis (`PreparedMesh.principal_axis`) and
+    return the better polish if it scores turn_margin above the pose (0: off); turn_below: only
+    for a pose scoring below this."""
 
     enabled: bool = True
     below: float = 0.7
@@ -55,6 +58,16 @@ class HypothesisConfig:
     shift_diameters: float = 0.5
     shift_axes: str = "xy"
     after_guard: bool = True
+    # the turn check, session 12 (tuning seeds 0 / 3 / 4, 64 / 64 / 128 paper-jitter frames, the
+    # default pipeline's returned poses, /tmp probes): polishing the pose turned -/+ 30 deg about
+    # the principal axis and keeping it at >= 0.05 above the returned pose's score moved 2 / 1 / 2
+    # misses to ADD < 0.1 d (returned poses 0.12-0.27 d off, scoring 0.61-0.88; the turned
+    # polishes 0.87-0.96) and no hit away; -/+ 60 deg as well lost one hit (seed 4) at margins
+    # 0.02-0.05; a margin of 0.02 lost one hit (seed 0). The raw turned poses score too low to pick
+    # from without the polish (0.51-0.61 where their polish reached 0.89-0.96).
+    turn_deg: float = 30.0
+    turn_below: float = 0.9
+    turn_margin: float = 0.05
 
     def __post_init__(self):
         if not 0.0 <= self.below <= 1.0:
@@ -71,6 +84,12 @@ class HypothesisConfig:
             raise InputError(f"HypothesisConfig.passes must be an int in [1, 4], got {self.passes!r}.")
         if not 0.0 <= self.shift_diameters <= 2.0:
             raise InputError(f"HypothesisConfig.shift_diameters must be in [0, 2] (x the diameter), got {self.shift_diameters}.")
+        if not 0.0 <= self.turn_deg <= 90.0:
+            raise InputError(f"HypothesisConfig.turn_deg must be in [0, 90] degrees (0: no turn check), got {self.turn_deg}.")
+        if not 0.0 <= self.turn_below <= 1.0:
+            raise InputError(f"HypothesisConfig.turn_below must be a score in [0, 1], got {self.turn_below}.")
+        if not 0.0 <= self.turn_margin < 1.0:
+            raise InputError(f"HypothesisConfig.turn_margin must be in [0, 1) (score units), got {self.turn_margin}.")
         if not self.shift_axes or set(self.shift_axes) - set("xyz") or len(set(self.shift_axes)) != len(self.shift_axes):
             raise InputError(f"HypothesisConfig.shift_axes must be distinct letters of 'xyz', got {self.shift_axes!r}.")
 
@@ -98,4 +117,19 @@ def shifted_starts(T_cam_obj: np.ndarray, shift_m: float, axes: str = "xy") -> l
             H = T.copy()
             H[axis, 3] += sign * shift_m
             out.append(H)
+    return out
+
+
+def turned_poses(T_cam_obj: np.ndarray, centre_obj: np.ndarray, axis_obj: np.ndarray, angle_deg: float) -> list[np.ndarray]:
+    """(4, 4) T_cam_obj -> [T turned by -angle, T turned by +angle] about the object-frame axis
+    axis_obj (unit) through the object-frame point centre_obj (T @ the turn, which keeps
+    centre_obj where T puts it)."""
+    T = np.asarray(T_cam_obj, np.float64)
+    c = np.asarray(centre_obj, np.float64)
+    out = []
+    for sign in (-1.0, 1.0):
+        R = so3_exp(np.asarray(axis_obj, np.float64) * sign * np.deg2rad(angle_deg))
+        turn = np.eye(4)
+        turn[:3, :3], turn[:3, 3] = R, c - R @ c
+        out.append(T @ turn)
     return out

@@ -23,7 +23,7 @@ from ..render import Light, PreparedMesh, RenderResult, render, render_strided, 
 from ..validate import check_depth, check_in_front, check_K, check_pose, check_rgb
 from .crop import crop_box_from_pose, warp_depth, warp_rgb
 from .graphs import Graphs
-from .hypotheses import HypothesisConfig, rotated_starts, shifted_starts
+from .hypotheses import HypothesisConfig, rotated_starts, shifted_starts, turned_poses
 from .induced_flow import pose_induced_flow, reference_projection
 from .inputs import crop_inputs, grid_depth_from_crop
 from .manifest import load_manifest
@@ -117,16 +117,21 @@ class RefinerConfig:
     # the diameter from the initial pose (closer, its own polish stands for both)
     polish_initial_min_move: float = 0.05
     guard: bool = True  # keep the initial pose when the refined one is implausible
-    guard_max_shift_diameters: float = 1.0  # moved further than this x the object diameter
-    # ... except along the viewing ray of the initial pose's centre, where the guard allows
-    # max(guard_max_shift_diameters x diameter, this x the initial distance): an estimator's depth
-    # error grows with distance, not with the object's size (the allowed region is an ellipsoid
-    # about the initial centre; 0: a sphere of guard_max_shift_diameters, as before session 11) ...
-    guard_max_depth_shift: float = 0.2
-    # ... and a network pose outside that sphere (inside the ellipsoid) is returned, itself or
-    # its polish, only if it scores at least this (a far move the depth merely half supports is
-    # as often a wrong surface as the object)
+    # The guard's reach: a pose whose centre moved outside an ellipsoid about the initial centre
+    # is rejected; its semi-axes are guard_far_shift_diameters x the diameter across the viewing
+    # ray, and along it the larger of that and guard_max_depth_shift x the initial distance (an
+    # estimator's depth error grows with distance, not with the object's size). A pose that moved
+    # beyond the sphere of guard_max_shift_diameters x the diameter but inside the ellipsoid is
+    # returned, itself or its polish, only if it scores >= guard_depth_shift_min_score (a far move
+    # the depth merely half supports is as often a wrong surface as the object). Session 10: the
+    # sphere alone; session 11: the ellipsoid along the ray (0.2 x the distance, floor 0.6);
+    # session 12: 1.5 d across as well (benchmarks/hypotheses.md: paper-jitter tuning seeds 3 / 4 AR
+    # 91.5 / 89.7 -> 92.7 / 91.2, ADD < 0.1 d 85.9 / 83.6 -> 85.9 / 85.2 %, seed 0 and the noise
+    # sweep unchanged, LM-O poses identical; 2 d the same; a floor of 0.75: +1 / -1 frames)
+    guard_max_shift_diameters: float = 1.0
+    guard_max_depth_shift: float = 0.2  # (0 and guard_far_shift_diameters 1: the sphere alone)
     guard_depth_shift_min_score: float = 0.6
+    guard_far_shift_diameters: float = 1.5  # (values below guard_max_shift_diameters act as it)
     guard_max_rotation_deg: float = 90.0
     # network confidence (mean GN weight, last iteration) below this: diverged. None = the model's
     # own calibrated value (manifest "calibration": {"guard_min_confidence": ...}, written by
@@ -158,6 +163,8 @@ class RefinerConfig:
             raise InputError("RefinerConfig guard thresholds must be positive.")
         if not 0.0 <= self.guard_depth_shift_min_score <= 1.0:
             raise InputError(f"RefinerConfig.guard_depth_shift_min_score must be a score in [0, 1], got {self.guard_depth_shift_min_score}.")
+        if not 0.0 < self.guard_far_shift_diameters <= 10.0:
+            raise InputError(f"RefinerConfig.guard_far_shift_diameters must be in (0, 10] (diameters), got {self.guard_far_shift_diameters}.")
         if not 0.0 <= self.guard_max_depth_shift <= 1.0:
             raise InputError(f"RefinerConfig.guard_max_depth_shift must be in [0, 1] (x the initial distance), got {self.guard_max_depth_shift}.")
         if not 0.0 <= self.polish_tolerance <= 1.0:
@@ -177,7 +184,7 @@ class RefinerConfig:
 
 
 # RefineResult.chosen values: which candidate was returned
-CHOSEN = ("initial", "polished initial", "network", "polished", "registered", "hypothesis")
+CHOSEN = ("initial", "polished initial", "network", "polished", "registered", "hypothesis", "turned")
 
 
 @dataclass(frozen=True)
@@ -186,8 +193,8 @@ class RefineResult:
     (poses[0] is the initial pose, then one per network iteration of every pass); score: the
     depth/edge agreement in [0, 1] of the returned pose (score.pose_score); chosen: which
     candidate was returned (CHOSEN: "initial", "polished initial" (the initial pose's depth polish,
-    with RefinerConfig.polish_initial), "network", "polished", "registered", or "hypothesis":
-    the multi-start rescue's pose, hypotheses.py); confidence: the network's own confidence
+    with RefinerConfig.polish_initial), "network", "polished", "registered", "hypothesis":
+    the multi-start rescue's pose, or "turned": the turn check's, hypotheses.py); confidence: the network's own confidence
     after its last iteration (mean Gauss-Newton weight over the valid grid cells, in (0, 1);
     None when the network did not run or the model has no confidence output); timings_ms:
     per stage."""
@@ -326,6 +333,7 @@ class PoseRefiner:
             picks.append((status, *self._select(prepared_meshes[i], p, P0s[i], [("network", pose, floor)], status)))
         if n_iter:
             self._hypotheses(rgb, depth, K, prepared_meshes, preps, P0s, picks, n_iter)
+        self._turns(prepared_meshes, preps, P0s, picks)
         results = []
         for i, p in enumerate(preps):
             status, pose, score, chosen, t_sel = picks[i]
@@ -439,16 +447,20 @@ class PoseRefiner:
 
     def _shift_ratio(self, P0: np.ndarray, P: np.ndarray, diameter: float, sphere: bool = False) -> float:
         """The guard's measure of P's move from P0: 1 on the boundary of the allowed ellipsoid
-        about P0's centre (semi-axes guard_max_shift_diameters x diameter across the viewing ray,
+        about P0's centre (semi-axes guard_far_shift_diameters x diameter across the viewing ray,
         the larger of that and guard_max_depth_shift x the distance along it; sphere: of the
-        sphere guard_max_shift_diameters x diameter instead)."""
+        sphere guard_max_shift_diameters x diameter instead, beyond which a pose needs
+        guard_depth_shift_min_score)."""
         cfg, c0 = self.config, P0[:3, 3]
         ray = c0 / max(np.linalg.norm(c0), 1e-9)
         shift = P[:3, 3] - c0
         along = float(shift @ ray)
         across = float(np.linalg.norm(shift - along * ray))
-        reach = cfg.guard_max_shift_diameters * diameter
-        reach_along = reach if sphere else max(reach, cfg.guard_max_depth_shift * float(np.linalg.norm(c0)))
+        if sphere:
+            reach = reach_along = cfg.guard_max_shift_diameters * diameter
+        else:
+            reach = max(cfg.guard_far_shift_diameters, cfg.guard_max_shift_diameters) * diameter
+            reach_along = max(reach, cfg.guard_max_depth_shift * float(np.linalg.norm(c0)))
         return float(np.hypot(across / reach, along / reach_along))
 
     def _depth_supports(self, mesh: PreparedMesh, p: _Prepared, P: np.ndarray) -> bool:
@@ -522,6 +534,31 @@ class PoseRefiner:
                 status = Status.OK if chosen == "hypothesis" else status
             picks[i] = (status, pose, score, chosen, {**t_sel, "hypotheses_network_ms": (t1 - t0) * 1e3,
                                                       **{f"hypotheses_{k}": v for k, v in t_h.items()}})
+
+    def _turns(self, meshes: list[PreparedMesh], preps: list[_Prepared], P0s: list[np.ndarray], picks: list[tuple]) -> None:
+        """Turn check (hypotheses.py), last: for each object whose selected pose has status OK
+        and scores below config.hypotheses.turn_below, polish that pose turned -/+ turn_deg about
+        the mesh's principal axis; the better polish replaces it when it passes the guard and
+        scores at least turn_margin higher and >= config.min_score (in the object's first crop;
+        a polish that moved beyond guard_max_shift_diameters also needs
+        guard_depth_shift_min_score). Updates picks in place."""
+        cfg = self.config.hypotheses
+        if not (cfg.enabled and cfg.turn_deg and self.config.select_by_score and self.config.polish.enabled):
+            return
+        for i, (status, pose, score, chosen, t_sel) in enumerate(picks):
+            if status is not Status.OK or score >= cfg.turn_below:
+                continue
+            t0, (mesh, p), best = time.perf_counter(), (meshes[i], preps[i]), None
+            for T in turned_poses(pose, *mesh.principal_axis, cfg.turn_deg):
+                pol = polish_pose(mesh, p.K_crop, T, p.depth_crop, self.config.polish)
+                if pol.status is PolishStatus.OK and self._guard(P0s[i], pol.pose, mesh.diameter, Status.OK)[2] == "":
+                    sc = pose_score(mesh, p.K_crop, pol.pose, p.depth_crop, stride=SCORE_STRIDE).score
+                    far = self._shift_ratio(P0s[i], pol.pose, mesh.diameter, sphere=True) > 1.0
+                    if (best is None or sc > best[1]) and not (far and sc < self.config.guard_depth_shift_min_score):
+                        best = (pol.pose, sc)
+            if best is not None and best[1] >= max(score + cfg.turn_margin, self.config.min_score):
+                pose, score, chosen = best[0], best[1], "turned"
+            picks[i] = (status, pose, score, chosen, {**t_sel, "turns_ms": (time.perf_counter() - t0) * 1e3})
 
     def _loop(self, preps: list[_Prepared], n_iter: int, trajectories: list[list[np.ndarray]], stage: dict,
               confidences: list[list[float]]) -> None:

@@ -190,6 +190,25 @@ class PreparedMesh:
         return self.vertices[idx]
 
     @cached_property
+    def principal_axis(self) -> tuple[np.ndarray, np.ndarray]:
+        """(centre (3,), unit axis (3,)), object frame: the surface's area-weighted centroid and
+        the eigenvector of its second-moment matrix whose eigenvalue stands apart from the other
+        two (eigenvalues l0 <= l1 <= l2: the largest's if (l1 - l0) / l1 < (l2 - l1) / l2, else the
+        smallest's; a body of revolution's axis, a box's long or short axis). Exact over the
+        triangles: a uniform triangle (a, b, c) has mean m = (a + b + c) / 3 and
+        E[x x^T] = (a a^T + b b^T + c c^T + 9 m m^T) / 12."""
+        v = self.face_vertices
+        area = 0.5 * np.linalg.norm(np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]), axis=1)
+        w = area / area.sum() if area.sum() > 0 else np.full(len(v), 1.0 / len(v))
+        m = v.mean(1)
+        centre = w @ m
+        q, mc = v - centre, m - centre
+        second = (np.einsum("f,fki,fkj->ij", w, q, q) + 9 * np.einsum("f,fi,fj->ij", w, mc, mc)) / 12
+        ev, V = np.linalg.eigh(second)
+        axis = V[:, 2] if (ev[1] - ev[0]) * ev[2] < (ev[2] - ev[1]) * ev[1] else V[:, 0]
+        return centre, axis / np.linalg.norm(axis)
+
+    @cached_property
     def bbox_corners(self) -> np.ndarray:
         """(8, 3) corners of the axis-aligned box in the object frame."""
         lo, hi = self.vertices.min(0), self.vertices.max(0)
