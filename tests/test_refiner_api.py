@@ -59,7 +59,8 @@ def test_one_uncroppable_object_does_not_stop_the_others(refiner, frame):
                                        ({"select_margin": -0.1}, "select_margin"), ({"min_score": 1.5}, "min_score"), ({"passes": 0}, "passes"),
                                        ({"polish_initial_min_move": -1.0}, "polish_initial_min_move"),
                                        ({"repass_min_move": -0.1}, "repass_min_move"),
-                                       ({"polish_tolerance": -0.1}, "polish_tolerance")])
+                                       ({"polish_tolerance": -0.1}, "polish_tolerance"),
+                                       ({"polish_refined_below": 1.5}, "polish_refined_below")])
 def test_config_is_validated(kw, match):
     with pytest.raises(InputError, match=match):
         RefinerConfig(**kw)
@@ -389,6 +390,26 @@ def test_a_proposal_below_its_floor_is_not_returned(frame):
     barred = ref._select(pm, p, P0, [("network", Pg, 1.01)], Status.OK)
     assert free[2] in ("network", "polished") and free[1] > 0.7
     assert barred[2] in ("initial", "polished initial") and barred[1] < free[1]
+
+
+def test_the_best_refined_pose_is_polished_even_when_the_initial_one_scores_higher(frame):
+    """Initial pose 80 mm behind the truth, the network's 15 mm behind: both score ~0 (beyond the
+    10 mm tolerance) and the initial one slightly higher. With polish_refined_below (default) the
+    network pose's polish is a candidate and reaches the truth; without it only the initial pose
+    is polished (and registered), ending far off."""
+    ref = PoseRefiner.from_onnx(scflow2.default_model_dir())
+    off = PoseRefiner.from_onnx(scflow2.default_model_dir(), config=RefinerConfig(polish_refined_below=0.0))
+    pm, c = ref.prepare_mesh(frame.mesh).centred
+    Pg = frame.T_gt @ make_pose(np.eye(3), c)
+    P0, Pn = Pg.copy(), Pg.copy()
+    P0[2, 3] += 0.08
+    Pn[2, 3] += 0.015
+    p = ref._prepare(frame.rgb, frame.depth, frame.K, pm, P0)
+    err = lambda T: np.linalg.norm(T[:3, 3] - Pg[:3, 3])  # noqa: E731
+    pose, score, chosen, _ = ref._select(pm, p, P0, [("network", Pn)], Status.OK)
+    assert chosen == "polished" and score > 0.8 and err(pose) < 0.002
+    pose, score, chosen, _ = off._select(pm, p, P0, [("network", Pn)], Status.OK)
+    assert err(pose) > 0.02 and score < 0.8
 
 
 def test_min_score_keeps_the_input_when_the_depth_supports_no_candidate(frame):

@@ -200,9 +200,10 @@ def build_methods(names: Sequence[str], model_dir: str | Path | None = None, ite
             out[n] = initial_method
         elif n == "network":
             out[n] = Scflow2Method(model_dir, iterations, config=RefinerConfig(select_by_score=False))
-        elif n == "polish":  # depth polish of the initial pose only (no network, no NN-ICP rescue)
-            out[n] = Scflow2Method(model_dir, iterations=0, config=RefinerConfig(register=RegisterConfig(enabled=False)))
-        elif n == "polish+register":  # the refiner's classical stages alone: polish, then the NN-ICP rescue
+        elif n == "polish":  # depth polish of the initial pose only (no network, no NN-ICP rescue, no turn check)
+            out[n] = Scflow2Method(model_dir, iterations=0, config=RefinerConfig(register=RegisterConfig(enabled=False),
+                                                                            hypotheses=HypothesisConfig(turn_deg=0.0)))
+        elif n == "polish+register":  # the refiner's classical stages alone: polish, the NN-ICP rescue, the turn check
             out[n] = Scflow2Method(model_dir, iterations=0)
         elif n == "scflow2-no-rescue":  # the default pipeline without the multi-start rescue and the turn check (hypotheses.py)
             out[n] = Scflow2Method(model_dir, iterations, config=RefinerConfig(hypotheses=HypothesisConfig(enabled=False)))

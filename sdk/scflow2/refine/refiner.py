@@ -113,6 +113,14 @@ class RefinerConfig:
     # idle: polish stage 5.9 ms without the initial pose's polish, 9.0 ms with these settings,
     # 10.0 ms at stride 2, 11.9 ms with the full polish settings
     initial_polish: PolishConfig = PolishConfig(steps=4, max_renders=1, render_stride=4)
+    # when the initial pose scores best but below this, polish the best refined candidate (the
+    # network's pose, or a rescue's) as well (0: never): a refined pose a centimetre off can score
+    # as low as a far worse input (0 where the tolerance is 10 mm and the object is 0.18 d off) and
+    # reach the truth only through its polish (session 12: paper-jitter seed 4 frame 36, network
+    # 0.18 d / score 0.00, its polish 0.01 d / 0.64; before, only the initial pose was polished
+    # there). Tuning seeds, paper jitter ADD < 0.1 d: seed 4 87.5 -> 89.1 %, seed 0 96.9 either
+    # way; polishing it whatever the input scored cost seed 0's noise L3 0.3 AR (99.8 -> 99.5)
+    polish_refined_below: float = 0.6
     # ... only when the best candidate moved some point of the object's box further than this x
     # the diameter from the initial pose (closer, its own polish stands for both)
     polish_initial_min_move: float = 0.05
@@ -167,6 +175,8 @@ class RefinerConfig:
             raise InputError(f"RefinerConfig.guard_far_shift_diameters must be in (0, 10] (diameters), got {self.guard_far_shift_diameters}.")
         if not 0.0 <= self.guard_max_depth_shift <= 1.0:
             raise InputError(f"RefinerConfig.guard_max_depth_shift must be in [0, 1] (x the initial distance), got {self.guard_max_depth_shift}.")
+        if not 0.0 <= self.polish_refined_below <= 1.0:
+            raise InputError(f"RefinerConfig.polish_refined_below must be a score in [0, 1], got {self.polish_refined_below}.")
         if not 0.0 <= self.polish_tolerance <= 1.0:
             raise InputError(f"RefinerConfig.polish_tolerance must be in [0, 1] (score units), got {self.polish_tolerance}.")
         if not self.repass_min_move >= 0.0:
@@ -391,15 +401,18 @@ class PoseRefiner:
         t1 = time.perf_counter()
         cfg = self.config.polish
         starts = [j] + ([0] if j and self._polish_initial_too(mesh, p.K_crop, P0, cands[j]) else [])
-        for b in starts:  # the best candidate's polish, and the initial pose's own
-            c = cfg if b == starts[0] else self.config.initial_polish
+        k = 1 + int(np.argmax(scores[1:])) if len(cands) > 1 else 0
+        if j == 0 and k and scores[0] < self.config.polish_refined_below and not np.array_equal(cands[k], P0):
+            starts.append(k)  # the best refined candidate's polish too (none without the network)
+        for b in starts:  # the best candidate's polish, the initial pose's own, the best refined one's
+            own = b == 0 and b != starts[0]  # the initial pose's own (cheaper) polish
+            c = self.config.initial_polish if own else cfg
             ren = renders[b] if c.render_stride == s else None
             if ren is None and b == 0 and p.ren is not None:  # the initial pose: its crop render, subsampled
                 ren = subsample(p.ren, c.render_stride)
             pol = polish_pose(mesh, p.K_crop, cands[b], p.depth_crop, c, ren=ren)
             if pol.status is PolishStatus.OK:
-                add("polished" if b == starts[0] else "polished initial", pol.pose, b,
-                    self.config.polish_tolerance if b else 0.0)
+                add("polished initial" if own else "polished", pol.pose, b, self.config.polish_tolerance if b else 0.0)
         t2 = time.perf_counter()
         j, reg_cfg = int(np.argmax(scores)), self.config.register
         if reg_cfg.enabled and scores[j] < reg_cfg.rescue_below:
