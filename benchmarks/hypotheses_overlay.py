@@ -1,9 +1,11 @@
-"""Picture of the multi-start rescue: paper-jitter frames where the refiner without it ends in a
-wrong rotation basin and the default (with it) does not. Contours: ground truth (blue), initial
-(red), without the rescue (orange), default scflow2 (green, drawn last), each panel cropped around
-the object; the scores are the refiner's (score.pose_score).
+"""Picture of the multi-start rescue (or of the turn check): paper-jitter frames where the refiner
+without it ends in a wrong rotation basin and the default (with it) does not. Contours: ground truth
+(blue), initial (red), without it (orange), default scflow2 (green, drawn last), each panel cropped
+around the object; the scores are the refiner's (score.pose_score).
 
-    python benchmarks/hypotheses_overlay.py [N_FRAMES] [OUT.png]    (default 64, benchmarks/hypotheses_overlay.png)
+    python benchmarks/hypotheses_overlay.py [N_FRAMES] [OUT.png] [rescue|turn] [SEED]
+    (defaults 64, benchmarks/hypotheses_overlay.png, rescue, 0; the turn check's picture:
+     python benchmarks/hypotheses_overlay.py 128 benchmarks/turn_check_overlay.png turn 4)
 """
 
 import sys
@@ -23,28 +25,32 @@ NO_RESCUE_BGR = (0, 160, 255)  # orange
 PANELS, SIDE = 4, 320
 
 
-def main(n: int = 64, out: str = "benchmarks/hypotheses_overlay.png") -> None:
-    frames = make_frames(zoo_sources(registry_cache=Path("cache/meshes")), n, seed=0, progress=False)
+def main(n: int = 64, out: str = "benchmarks/hypotheses_overlay.png", mode: str = "rescue", seed: int = 0) -> None:
+    frames = make_frames(zoo_sources(registry_cache=Path("cache/meshes")), n, seed=seed, progress=False)
     on = PoseRefiner.from_onnx(default_model_dir())
-    off = PoseRefiner.from_onnx(default_model_dir(), config=RefinerConfig(hypotheses=HypothesisConfig(enabled=False)))
+    hyp_off, chosen, label = {"rescue": (HypothesisConfig(enabled=False), "hypothesis", "no rescue"),
+                              "turn": (HypothesisConfig(turn_deg=0.0), "turned", "no turn check")}[mode]
+    off = PoseRefiner.from_onnx(default_model_dir(), config=RefinerConfig(hypotheses=hyp_off))
     panels = []
     for f in frames:
-        T0 = jitter_pose(np.random.default_rng([0, sweep.PAPER_JITTER_TAG, f.index]), f.T_gt, SampleConfig())
+        T0 = jitter_pose(np.random.default_rng([seed, sweep.PAPER_JITTER_TAG, f.index]), f.T_gt, SampleConfig())
         a, b = off.refine(f.rgb, f.depth, f.K, f.mesh, T0), on.refine(f.rgb, f.depth, f.K, f.mesh, T0)
         ok = lambda T: evaluate_pose(f, T)["add_m"] < 0.1 * f.diameter  # noqa: E731
-        if b.chosen != "hypothesis" or ok(a.pose) or not ok(b.pose):
+        if b.chosen != chosen or ok(a.pose) or not ok(b.pose):
             continue
         layers = [(f.mesh, f.T_gt, GT_BGR, "ground truth"), (f.mesh, T0, BEFORE_BGR, "initial"),
-                  (f.mesh, a.pose, NO_RESCUE_BGR, f"no rescue ({a.score:.2f})"), (f.mesh, b.pose, AFTER_BGR, f"scflow2 ({b.score:.2f})")]
+                  (f.mesh, a.pose, NO_RESCUE_BGR, f"{label} ({a.score:.2f})"), (f.mesh, b.pose, AFTER_BGR, f"scflow2 ({b.score:.2f})")]
         crop = draw_overlay(f.rgb, f.K, layers, title=f.name, crop_side=SIDE)
         panels.append(crop)
         if len(panels) == PANELS:
             break
     if not panels:
-        raise SystemExit("no frame where the rescue turned a miss into ADD < 0.1 d")
+        raise SystemExit(f"no frame where the {mode} turned a miss into ADD < 0.1 d")
     cv2.imwrite(out, np.concatenate(panels, axis=1))
     print(f"wrote {out} ({len(panels)} panels)")
 
 
 if __name__ == "__main__":
-    main(int(sys.argv[1]) if len(sys.argv) > 1 else 64, sys.argv[2] if len(sys.argv) > 2 else "benchmarks/hypotheses_overlay.png")
+    a = sys.argv[1:]
+    main(int(a[0]) if a else 64, a[1] if len(a) > 1 else "benchmarks/hypotheses_overlay.png",
+         a[2] if len(a) > 2 else "rescue", int(a[3]) if len(a) > 3 else 0)

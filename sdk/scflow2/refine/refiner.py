@@ -204,8 +204,9 @@ class RefineResult:
     depth/edge agreement in [0, 1] of the returned pose (score.pose_score); chosen: which
     candidate was returned (CHOSEN: "initial", "polished initial" (the initial pose's depth polish,
     with RefinerConfig.polish_initial), "network", "polished", "registered", "hypothesis":
-    the multi-start rescue's pose, or "turned": the turn check's, hypotheses.py); confidence: the network's own confidence
-    after its last iteration (mean Gauss-Newton weight over the valid grid cells, in (0, 1);
+    the multi-start rescue's pose, or "turned": the turn check's, hypotheses.py); confidence:
+    the network's own confidence after its last iteration (mean Gauss-Newton weight over the
+    valid grid cells, in (0, 1);
     None when the network did not run or the model has no confidence output); timings_ms:
     per stage."""
 
