@@ -243,7 +243,8 @@ def test_turn_check_polishes_a_pose_turned_about_the_principal_axis(frame):
     P = turned_poses(Pg, *pm.principal_axis, 25.0)[1]
     p = ref._prepare(frame.rgb, frame.depth, frame.K, pm, P)
     s = pose_score(pm, p.K_crop, P, p.depth_crop).score
-    for r, expect in ((ref, "turned"), (make(turn_deg=0.0), "network"), (make(turn_below=s), "network")):
+    for r, expect in ((ref, "turned"), (make(turn_screen_stride=0), "turned"), (make(turn_deg=0.0), "network"),
+                      (make(turn_below=s), "network")):
         picks = [(Status.OK, P, s, "network", {})]
         r._turns([pm], [p], [P], picks)
         status, Q, sq, chosen, t = picks[0]
@@ -256,11 +257,41 @@ def test_turn_check_polishes_a_pose_turned_about_the_principal_axis(frame):
             assert sq == s
 
 
+def test_turn_check_gives_the_full_polish_only_to_a_screened_turn_that_beats_the_pose(frame, monkeypatch):
+    """With turn_screen_stride (the default, 4), both turns get a cheap polish at that stride and
+    one render; only the better one, and only if it already scores above the pose, gets the full
+    polish: 3 polishes from a turned pose (the screen passes), 2 from the true pose (a turn of it
+    scores lower), 2 full ones without screening."""
+    import scflow2.refine.refiner as refiner_mod
+    from scflow2 import HypothesisConfig
+    from scflow2.refine.hypotheses import turned_poses
+    from scflow2.refine.score import pose_score
+
+    calls = []
+    real = refiner_mod.polish_pose
+    monkeypatch.setattr(refiner_mod, "polish_pose", lambda *a, **kw: calls.append(a[4]) or real(*a, **kw))
+    d = scflow2.default_model_dir()
+    ref = PoseRefiner.from_onnx(d, config=RefinerConfig(hypotheses=HypothesisConfig(turn_below=1.0)))
+    pm, c = ref.prepare_mesh(frame.mesh).centred
+    Pg = frame.T_gt @ make_pose(np.eye(3), c)
+    for P, n_full in ((turned_poses(Pg, *pm.principal_axis, 25.0)[1], 1), (Pg, 0)):
+        p = ref._prepare(frame.rgb, frame.depth, frame.K, pm, P)
+        calls.clear()
+        ref._turns([pm], [p], [P], [(Status.OK, P, pose_score(pm, p.K_crop, P, p.depth_crop).score, "network", {})])
+        assert [c.render_stride for c in calls] == [4, 4] + [ref.config.polish.render_stride] * n_full
+        assert all(c.max_renders == 1 for c in calls[:2])
+    unscreened = PoseRefiner.from_onnx(d, config=RefinerConfig(hypotheses=HypothesisConfig(turn_below=1.0, turn_screen_stride=0)))
+    calls.clear()
+    unscreened._turns([pm], [p], [Pg], [(Status.OK, Pg, 0.5, "network", {})])
+    assert calls == [unscreened.config.polish] * 2
+
+
 @pytest.mark.parametrize("kw, match", [({"below": 1.5}, "below"), ({"accept_min": -0.1}, "accept_min"),
                                        ({"angle_deg": 0.0}, "angle_deg"), ({"passes": 0}, "passes"),
                                        ({"shift_diameters": -0.5}, "shift_diameters"), ({"shift_axes": "xw"}, "shift_axes"),
                                        ({"turn_deg": 120.0}, "turn_deg"), ({"turn_below": 1.5}, "turn_below"),
-                                       ({"turn_margin": -0.1}, "turn_margin")])
+                                       ({"turn_margin": -0.1}, "turn_margin"), ({"turn_screen_stride": 9}, "turn_screen_stride"),
+                                       ({"turn_screen_stride": 2.0}, "turn_screen_stride")])
 def test_hypothesis_config_is_validated(kw, match):
     from scflow2 import HypothesisConfig
 

@@ -37,7 +37,10 @@ class HypothesisConfig:
     rescued pose then returns status OK); turn_deg: the turn check, last of all: polish the
     pose turned -/+ this about the mesh's principal axis (`PreparedMesh.principal_axis`) and
     return the better polish if it scores turn_margin above the pose (0: off); turn_below: only
-    for a pose scoring below this."""
+    for a pose scoring below this; turn_screen_stride: screen the turns first with a cheap
+    polish (this render stride, one render) and give the refiner's full polish only to the
+    best screened turn, and only if it already scores above the pose (0: both turns get the
+    full polish)."""
 
     enabled: bool = True
     below: float = 0.7
@@ -68,6 +71,12 @@ class HypothesisConfig:
     turn_deg: float = 30.0
     turn_below: float = 0.9
     turn_margin: float = 0.05
+    # ... screened (session 13): each turn's cheap polish (stride 4, one render) first, the full
+    # polish for the better one only if it already scores above the pose. Tuning seeds 0 / 3 / 4,
+    # paper jitter ADD < 0.1 d 96.9 / 87.5 / 89.1 % either way (AR 97.8 / 93.4 -> 93.2 / 93.9); seed-0
+    # noise L3 / L10 / L30 / L50 AR 99.8 / 99.5 / 95.7 / 72.3 -> 99.8 / 99.5 / 95.7 / 72.2; the turn check
+    # on the demo frame (which scores 0.86, so it runs) 16 -> 8 ms (benchmarks/turn_cost.py)
+    turn_screen_stride: int = 4
 
     def __post_init__(self):
         if not 0.0 <= self.below <= 1.0:
@@ -90,6 +99,8 @@ class HypothesisConfig:
             raise InputError(f"HypothesisConfig.turn_below must be a score in [0, 1], got {self.turn_below}.")
         if not 0.0 <= self.turn_margin < 1.0:
             raise InputError(f"HypothesisConfig.turn_margin must be in [0, 1) (score units), got {self.turn_margin}.")
+        if not (isinstance(self.turn_screen_stride, int) and 0 <= self.turn_screen_stride <= 8):
+            raise InputError(f"HypothesisConfig.turn_screen_stride must be an int in [0, 8] (0: no screening), got {self.turn_screen_stride!r}.")
         if not self.shift_axes or set(self.shift_axes) - set("xyz") or len(set(self.shift_axes)) != len(self.shift_axes):
             raise InputError(f"HypothesisConfig.shift_axes must be distinct letters of 'xyz', got {self.shift_axes!r}.")
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import threading
 import time
 import weakref
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import Enum
 from pathlib import Path
 
@@ -559,20 +559,33 @@ class PoseRefiner:
         cfg = self.config.hypotheses
         if not (cfg.enabled and cfg.turn_deg and self.config.select_by_score and self.config.polish.enabled):
             return
+        full = self.config.polish
+        screen = replace(full, render_stride=cfg.turn_screen_stride, max_renders=1) if cfg.turn_screen_stride else None
         for i, (status, pose, score, chosen, t_sel) in enumerate(picks):
             if status is not Status.OK or score >= cfg.turn_below:
                 continue
-            t0, (mesh, p), best = time.perf_counter(), (meshes[i], preps[i]), None
-            for T in turned_poses(pose, *mesh.principal_axis, cfg.turn_deg):
-                pol = polish_pose(mesh, p.K_crop, T, p.depth_crop, self.config.polish)
-                if pol.status is PolishStatus.OK and self._guard(P0s[i], pol.pose, mesh.diameter, Status.OK)[2] == "":
-                    sc = pose_score(mesh, p.K_crop, pol.pose, p.depth_crop, stride=SCORE_STRIDE).score
-                    far = self._shift_ratio(P0s[i], pol.pose, mesh.diameter, sphere=True) > 1.0
-                    if (best is None or sc > best[1]) and not (far and sc < self.config.guard_depth_shift_min_score):
-                        best = (pol.pose, sc)
+            t0, (mesh, p) = time.perf_counter(), (meshes[i], preps[i])
+            best = self._best_polish(mesh, p, P0s[i], turned_poses(pose, *mesh.principal_axis, cfg.turn_deg), screen or full)
+            if screen is not None and best is not None:  # the screened turn's full polish, if it already beats the pose
+                best = self._best_polish(mesh, p, P0s[i], [best[0]], full) if best[1] > score else None
             if best is not None and best[1] >= max(score + cfg.turn_margin, self.config.min_score):
                 pose, score, chosen = best[0], best[1], "turned"
             picks[i] = (status, pose, score, chosen, {**t_sel, "turns_ms": (time.perf_counter() - t0) * 1e3})
+
+    def _best_polish(self, mesh: PreparedMesh, p: _Prepared, P0: np.ndarray, starts: list[np.ndarray],
+                     cfg: PolishConfig) -> tuple[np.ndarray, float] | None:
+        """The best-scoring (pose, score) of the polishes (cfg) of starts whose polish is OK and
+        passes the guard (beyond guard_max_shift_diameters only at guard_depth_shift_min_score),
+        or None."""
+        best = None
+        for T in starts:
+            pol = polish_pose(mesh, p.K_crop, T, p.depth_crop, cfg)
+            if pol.status is PolishStatus.OK and self._guard(P0, pol.pose, mesh.diameter, Status.OK)[2] == "":
+                sc = pose_score(mesh, p.K_crop, pol.pose, p.depth_crop, stride=SCORE_STRIDE).score
+                far = self._shift_ratio(P0, pol.pose, mesh.diameter, sphere=True) > 1.0
+                if (best is None or sc > best[1]) and not (far and sc < self.config.guard_depth_shift_min_score):
+                    best = (pol.pose, sc)
+        return best
 
     def _loop(self, preps: list[_Prepared], n_iter: int, trajectories: list[list[np.ndarray]], stage: dict,
               confidences: list[list[float]]) -> None:
