@@ -1,5 +1,6 @@
-"""Paired cost of the turn check (HypothesisConfig.turn_deg, session 12): the default refiner
-against the same with turn_deg=0, in one process on the same onnxruntime sessions, interleaved,
+"""Paired cost of the turn check (HypothesisConfig.turn_deg, sessions 12-13): the default
+refiner against the same with the turns screened by a cheap polish (turn_screen_stride=4, opt-in)
+and without the check (turn_deg=0), in one process on the same onnxruntime sessions, interleaved,
 on the demo frame from its own initial pose and from 10 deg / 10 mm and 45 deg / 20 mm off
 (seeds 3 and 17). Prints median totals, the turn check's own median and which candidate won.
 
@@ -18,8 +19,9 @@ from scflow2.geometry import perturb_pose
 repeats = int(sys.argv[1]) if len(sys.argv) > 1 else 15
 f = sample_frame(0)
 ref = PoseRefiner.from_onnx(scflow2.default_model_dir())
-refs = {"turn check (default)": ref, "turn_deg=0": PoseRefiner(ref.folder, ref.graphs, ref.manifest,
-                                                               replace(ref.config, hypotheses=replace(ref.config.hypotheses, turn_deg=0.0)))}
+variant = lambda **kw: PoseRefiner(ref.folder, ref.graphs, ref.manifest,  # noqa: E731
+                                   replace(ref.config, hypotheses=replace(ref.config.hypotheses, **kw)))
+refs = {"turn check (default)": ref, "turn_screen_stride=4": variant(turn_screen_stride=4), "turn_deg=0": variant(turn_deg=0.0)}
 starts = {"demo T_init": f.T_init, "10 deg / 10 mm": perturb_pose(f.T_gt, 10.0, 0.01, np.random.default_rng(3)),
           "45 deg / 20 mm": perturb_pose(f.T_gt, 45.0, 0.02, np.random.default_rng(17))}
 for name, T0 in starts.items():

@@ -243,7 +243,7 @@ def test_turn_check_polishes_a_pose_turned_about_the_principal_axis(frame):
     P = turned_poses(Pg, *pm.principal_axis, 25.0)[1]
     p = ref._prepare(frame.rgb, frame.depth, frame.K, pm, P)
     s = pose_score(pm, p.K_crop, P, p.depth_crop).score
-    for r, expect in ((ref, "turned"), (make(turn_screen_stride=0), "turned"), (make(turn_deg=0.0), "network"),
+    for r, expect in ((ref, "turned"), (make(turn_screen_stride=4), "turned"), (make(turn_deg=0.0), "network"),
                       (make(turn_below=s), "network")):
         picks = [(Status.OK, P, s, "network", {})]
         r._turns([pm], [p], [P], picks)
@@ -258,7 +258,7 @@ def test_turn_check_polishes_a_pose_turned_about_the_principal_axis(frame):
 
 
 def test_turn_check_gives_the_full_polish_only_to_a_screened_turn_that_beats_the_pose(frame, monkeypatch):
-    """With turn_screen_stride (the default, 4), both turns get a cheap polish at that stride and
+    """With turn_screen_stride 4 (opt-in), both turns get a cheap polish at that stride and
     one render; only the better one, and only if it already scores above the pose, gets the full
     polish: 3 polishes from a turned pose (the screen passes), 2 from the true pose (a turn of it
     scores lower), 2 full ones without screening."""
@@ -271,7 +271,7 @@ def test_turn_check_gives_the_full_polish_only_to_a_screened_turn_that_beats_the
     real = refiner_mod.polish_pose
     monkeypatch.setattr(refiner_mod, "polish_pose", lambda *a, **kw: calls.append(a[4]) or real(*a, **kw))
     d = scflow2.default_model_dir()
-    ref = PoseRefiner.from_onnx(d, config=RefinerConfig(hypotheses=HypothesisConfig(turn_below=1.0)))
+    ref = PoseRefiner.from_onnx(d, config=RefinerConfig(hypotheses=HypothesisConfig(turn_below=1.0, turn_screen_stride=4)))
     pm, c = ref.prepare_mesh(frame.mesh).centred
     Pg = frame.T_gt @ make_pose(np.eye(3), c)
     for P, n_full in ((turned_poses(Pg, *pm.principal_axis, 25.0)[1], 1), (Pg, 0)):
@@ -280,7 +280,7 @@ def test_turn_check_gives_the_full_polish_only_to_a_screened_turn_that_beats_the
         ref._turns([pm], [p], [P], [(Status.OK, P, pose_score(pm, p.K_crop, P, p.depth_crop).score, "network", {})])
         assert [c.render_stride for c in calls] == [4, 4] + [ref.config.polish.render_stride] * n_full
         assert all(c.max_renders == 1 for c in calls[:2])
-    unscreened = PoseRefiner.from_onnx(d, config=RefinerConfig(hypotheses=HypothesisConfig(turn_below=1.0, turn_screen_stride=0)))
+    unscreened = PoseRefiner.from_onnx(d, config=RefinerConfig(hypotheses=HypothesisConfig(turn_below=1.0)))  # the default
     calls.clear()
     unscreened._turns([pm], [p], [Pg], [(Status.OK, Pg, 0.5, "network", {})])
     assert calls == [unscreened.config.polish] * 2

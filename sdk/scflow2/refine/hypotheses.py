@@ -71,12 +71,14 @@ class HypothesisConfig:
     turn_deg: float = 30.0
     turn_below: float = 0.9
     turn_margin: float = 0.05
-    # ... screened (session 13): each turn's cheap polish (stride 4, one render) first, the full
-    # polish for the better one only if it already scores above the pose. Tuning seeds 0 / 3 / 4,
-    # paper jitter ADD < 0.1 d 96.9 / 87.5 / 89.1 % either way (AR 97.8 / 93.4 -> 93.2 / 93.9); seed-0
-    # noise L3 / L10 / L30 / L50 AR 99.8 / 99.5 / 95.7 / 72.3 -> 99.8 / 99.5 / 95.7 / 72.2; the turn check
-    # on the demo frame (which scores 0.86, so it runs) 16 -> 8 ms (benchmarks/turn_cost.py)
-    turn_screen_stride: int = 4
+    # ... screened (session 13, opt-in): each turn's cheap polish (stride 4, one render) first,
+    # the full polish for the better one only if it already scores above the pose. Tuning seeds
+    # 0 / 3 / 4, paper jitter ADD < 0.1 d 96.9 / 87.5 / 89.1 % either way (AR 97.8 / 93.4 / 93.9 ->
+    # 97.8 / 93.2 / 93.9), seed-0 noise L3-L50 within 0.1 AR; the check on the demo frame (which
+    # scores 0.86, so it runs) 16 -> 8 ms (benchmarks/turn_cost.py). But on the held-out frames it
+    # lost one of the turn check's mends (seed 1 frame 30, 0.001 -> 0.20 d; ADD < 0.1 d 87.5 -> 85.9 %,
+    # seed 2 unchanged), so the default gives both turns the full polish (0)
+    turn_screen_stride: int = 0
 
     def __post_init__(self):
         if not 0.0 <= self.below <= 1.0:
