@@ -1,0 +1,30 @@
+"""ADD / ADD(-S) < 0.1 d recall split by whether the instance's mesh has a symmetry (found by
+bench/symmetry.py; ADD(-S) is ADD-S for those), from paper-jitter reports (paper_jitter.json of
+`bench_noise --paper-jitter`). An instance counts as symmetric where the network row's ADD-S
+differs from its ADD (the reports do not store the flag; the counts match their
+"N of M instances are symmetric" line).
+
+    python benchmarks/recall_by_symmetry.py benchmarks/paper_jitter_heldout/seed1 benchmarks/paper_jitter_heldout/seed2
+"""
+import json
+import sys
+from pathlib import Path
+
+
+def main(dirs: list[str]) -> None:
+    tally: dict[tuple[str, str], list[int]] = {}
+    for d in dirs:
+        inst = json.loads((Path(d) / "paper_jitter.json").read_text())["instances"]
+        sym = {r["instance"] for r in inst if r["method"] == "network" and abs(r["add_s_m"] - r["add_m"]) > 1e-12}
+        for r in inst:
+            t = tally.setdefault((r["method"], "symmetric" if r["instance"] in sym else "not symmetric"), [0, 0, 0])
+            t[0] += 1
+            t[1] += r["add_m"] < 0.1 * r["diameter"]
+            t[2] += r["add_s_m"] < 0.1 * r["diameter"]
+    print("| method | meshes | n | ADD < 0.1 d | ADD(-S) < 0.1 d |\n|---|---|---|---|---|")
+    for (m, k), (n, a, b) in sorted(tally.items()):
+        print(f"| {m} | {k} | {n} | {a} ({100 * a / n:.1f} %) | {b} ({100 * b / n:.1f} %) |")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:] or ["benchmarks/paper_jitter_heldout/seed1", "benchmarks/paper_jitter_heldout/seed2"])
