@@ -1,6 +1,6 @@
 """ADD / ADD(-S) < 0.1 d recall split by whether the instance's mesh has a symmetry (found by
 bench/symmetry.py; ADD(-S) is ADD-S for those), from paper-jitter reports (paper_jitter.json of
-`bench_noise --paper-jitter`). An instance counts as symmetric where the network row's ADD-S
+`bench_noise --paper-jitter`). An instance counts as symmetric where the initial row's ADD-S
 differs from its ADD (the reports do not store the flag; the counts match their
 "N of M instances are symmetric" line).
 
@@ -15,7 +15,7 @@ def main(dirs: list[str]) -> None:
     tally: dict[tuple[str, str], list[int]] = {}
     for d in dirs:
         inst = json.loads((Path(d) / "paper_jitter.json").read_text())["instances"]
-        sym = {r["instance"] for r in inst if r["method"] == "network" and abs(r["add_s_m"] - r["add_m"]) > 1e-12}
+        sym = {r["instance"] for r in inst if r["method"] == "initial" and abs(r["add_s_m"] - r["add_m"]) > 1e-12}
         for r in inst:
             t = tally.setdefault((r["method"], "symmetric" if r["instance"] in sym else "not symmetric"), [0, 0, 0])
             t[0] += 1

@@ -15,6 +15,22 @@ REPO = Path(__file__).resolve().parents[1]
 LMO_DIR = REPO.parent / "shared" / "data" / "lmo_real_frame"
 
 
+@pytest.fixture(scope="session")
+def refiner():
+    """The bundled default model with the default RefinerConfig."""
+    import scflow2
+
+    return scflow2.PoseRefiner.from_onnx(scflow2.default_model_dir())
+
+
+@pytest.fixture(scope="session")
+def frame():
+    """The bundled demo frame (scflow2.demo.sample_frame(0))."""
+    from scflow2.demo import sample_frame
+
+    return sample_frame(0)
+
+
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(12345)

@@ -168,3 +168,17 @@ def test_bop_evaluation_of_the_ground_truth_is_perfect():
     res = bn.evaluate_bop(ds, gt + [wrong])
     assert res["targets"] == 8
     assert res["ar"] == pytest.approx(1.0) and res["add_recall"] == pytest.approx(1.0)
+
+
+def test_mask_row_passes_the_frames_visible_mask(bumpy_source, monkeypatch):
+    """Frames keep the object's visible mask ((H, W) bool, as many pixels as visib_fract implies
+    it is not empty); 'scflow2+mask' (not a default row) hands it to refine(mask=)."""
+    frame = bn.make_frame(np.random.default_rng(3), [bumpy_source], 0)
+    assert frame.mask.shape == frame.depth.shape and frame.mask.dtype == bool and frame.mask.sum() >= 100
+    assert "scflow2+mask" not in bn.DEFAULT_METHODS
+    method = bn.build_methods(["scflow2+mask"])["scflow2+mask"]
+    seen = []
+    real = method.refiner.refine
+    monkeypatch.setattr(method.refiner, "refine", lambda *a, **kw: seen.append(kw["mask"]) or real(*a, **kw))
+    P, _ = method(frame, frame.T_gt)
+    assert np.isfinite(P).all() and seen[0] is frame.mask

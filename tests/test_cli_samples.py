@@ -67,6 +67,28 @@ def test_refine_command_from_files_without_torch(tmp_path):
     assert res["status"] == "ok" and (tmp_path / "out" / "overlay.png").exists()
 
 
+def test_refine_command_takes_a_mask(tmp_path, capsys):
+    """--mask PNG (nonzero = object): a pose 25 cm across and 20 cm deeper (about a diameter) is re-centred on it ("recentred" in
+    result.json) and ends within 2 mm; an unreadable mask file is a clear error."""
+    from scflow2.render import render
+
+    f = sample_frame(0)
+    cv2.imwrite(str(tmp_path / "rgb.png"), cv2.cvtColor(f.rgb, cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(tmp_path / "depth.png"), np.round(f.depth * 1000).astype(np.uint16))
+    cv2.imwrite(str(tmp_path / "mask.png"), render(f.mesh, f.K, f.T_gt, f.depth.shape).mask.astype(np.uint8) * 255)
+    f.mesh.trimesh.export(tmp_path / "mesh.ply")
+    pose = f.T_gt.copy()
+    pose[0, 3] += 0.25
+    pose[2, 3] += 0.2
+    args = ["refine", "--rgb", str(tmp_path / "rgb.png"), "--depth", str(tmp_path / "depth.png"), "--K", json.dumps(f.K.tolist()),
+            "--mesh", str(tmp_path / "mesh.ply"), "--pose", json.dumps(pose.tolist()), "--out", str(tmp_path / "out")]
+    assert cli_main(args + ["--mask", str(tmp_path / "mask.png")]) == 0
+    res = json.loads((tmp_path / "out" / "result.json").read_text())
+    assert res["recentred"] and np.linalg.norm(np.array(res["pose"])[:3, 3] - f.T_gt[:3, 3]) < 0.002
+    with pytest.raises(SystemExit, match="cannot read --mask"):
+        cli_main(args + ["--mask", str(tmp_path / "missing.png")])
+
+
 def test_refine_command_reports_bad_input_cleanly(tmp_path, capsys):
     f = sample_frame(1)
     cv2.imwrite(str(tmp_path / "rgb.png"), cv2.cvtColor(f.rgb, cv2.COLOR_RGB2BGR))

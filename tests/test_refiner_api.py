@@ -12,20 +12,9 @@ import trimesh
 
 import scflow2
 from scflow2 import InputError, ModelLoadError, PoseRefiner, RefinerConfig, RegisterConfig, Status
-from scflow2.demo import sample_frame
 from scflow2.geometry import make_pose
 from scflow2.refine.refiner import CHOSEN
 from scflow2.render import Appearance, PreparedMesh
-
-
-@pytest.fixture(scope="module")
-def refiner():
-    return PoseRefiner.from_onnx(scflow2.default_model_dir())
-
-
-@pytest.fixture(scope="module")
-def frame():
-    return sample_frame(0)
 
 
 def test_result_does_not_depend_on_the_mesh_origin(refiner, frame):

@@ -13,24 +13,12 @@ import trimesh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-import scflow2
-from scflow2 import InputError, PoseRefiner, Status
-from scflow2.demo import sample_frame
+from scflow2 import InputError, Status
 from scflow2.geometry import make_pose, perturb_pose, so3_exp
 
 CASES = {"n": 0}
 SETTINGS = settings(max_examples=int(os.environ.get("SCFLOW2_HYPOTHESIS_EXAMPLES", "40")), deadline=None,
                     suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
-
-
-@pytest.fixture(scope="module")
-def refiner() -> PoseRefiner:
-    return PoseRefiner.from_onnx(scflow2.default_model_dir())
-
-
-@pytest.fixture(scope="module")
-def frame():
-    return sample_frame(0)
 
 
 def _check_outcome(call):

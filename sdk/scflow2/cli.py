@@ -64,12 +64,18 @@ def _cmd_refine(args) -> int:
     pose = _read_matrix(args.pose, (4, 4), "pose")
     if args.pose_units == "mm":
         pose[:3, 3] /= 1000.0
+    mask = None
+    if args.mask:
+        mask = cv2.imread(args.mask, cv2.IMREAD_GRAYSCALE)
+        if mask is None:
+            raise SystemExit(f"cannot read --mask {args.mask}")
     mesh = PreparedMesh(args.mesh, units=args.mesh_units)
-    res = _model(args).refine(rgb, depth, K, mesh, pose, iterations=args.iterations)
+    res = _model(args).refine(rgb, depth, K, mesh, pose, iterations=args.iterations, mask=mask)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "result.json").write_text(json.dumps({"status": res.status.value, "message": res.message, "score": res.score,
-                                                 "chosen": res.chosen, "confidence": res.confidence, "pose": res.pose.tolist(),
+                                                 "chosen": res.chosen, "confidence": res.confidence, "recentred": res.recentred,
+                                                 "pose": res.pose.tolist(),
                                                  "initial_pose": res.initial_pose.tolist(), "timings_ms": res.timings_ms}, indent=2))
     img = draw_overlay(rgb, K, [(mesh, res.initial_pose, BEFORE_BGR, "before"), (mesh, res.pose, AFTER_BGR, "after")])
     cv2.imwrite(str(out / "overlay.png"), img)
@@ -143,6 +149,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mesh-units", choices=["m", "mm"], default="m")
     p.add_argument("--pose", required=True, help="4x4 T_cam_obj: JSON file or 16 numbers")
     p.add_argument("--pose-units", choices=["m", "mm"], default="m", help="units of the pose translation")
+    p.add_argument("--mask", help="optional mask image of the object's visible pixels (nonzero = object), e.g. a "
+                                  "detector's; re-centres an initial pose that misses it")
     p.add_argument("--out", required=True)
     _model_args(p)
     p.set_defaults(func=_cmd_refine)

@@ -94,6 +94,23 @@ def check_rgb(rgb, name: str = "rgb") -> np.ndarray:
     return rgb
 
 
+def check_mask(mask, shape: tuple[int, int], name: str = "mask") -> np.ndarray:
+    """mask: (H, W) bool, or integers / floats where nonzero = object (a detector's or a
+    segmenter's mask of the object's visible pixels) -> (H, W) bool with at least one pixel."""
+    mask = np.asarray(mask)
+    if mask.ndim != 2 or mask.shape != tuple(shape):
+        raise InputError(f"{name} must be a (H, W) = {tuple(shape)} array like rgb (the object's visible pixels), got shape {mask.shape}.")
+    if not (mask.dtype == bool or np.issubdtype(mask.dtype, np.number)):
+        raise InputError(f"{name} must be bool (or numeric, nonzero = object), got dtype {mask.dtype}.")
+    if mask.dtype != bool:
+        if not np.all(np.isfinite(mask)):
+            raise InputError(f"{name} contains NaN or inf; pass a bool mask (True = object).")
+        mask = mask != 0
+    if not mask.any():
+        raise InputError(f"{name} has no object pixels; pass None to refine this object without a mask.")
+    return mask
+
+
 def check_depth(depth, shape: tuple[int, int] | None = None, name: str = "depth") -> np.ndarray:
     """depth: (H, W) float metres, 0 = invalid; NaN/inf/negative become invalid (0).
 

@@ -100,7 +100,8 @@ class Frame:
 
     rgb: (H, W, 3) uint8; depth: (H, W) float32 sensor Z metres (0 = none); K: (3, 3);
     T_gt: (4, 4) metres; points: (N, 3) uniform surface samples (object frame, metres);
-    symmetries: (M, 4, 4) symmetry set, identity first (make_frame); visib_fract: visible / unoccluded pixels."""
+    symmetries: (M, 4, 4) symmetry set, identity first (make_frame); visib_fract: visible / unoccluded pixels;
+    mask: (H, W) bool, the object's visible pixels (an oracle detector's mask)."""
 
     index: int
     name: str
@@ -114,6 +115,7 @@ class Frame:
     symmetries: np.ndarray
     occlusion: float
     visib_fract: float
+    mask: np.ndarray | None = None  # (H, W) bool visible object pixels (the ground truth's; None: not kept)
 
     @property
     def size(self) -> tuple[int, int]:
@@ -157,7 +159,7 @@ def make_frame(rng: np.random.Generator, sources: Sequence[MeshSource], index: i
         if visib >= MIN_VISIB_FRACT and obs.visible.sum() >= 100:
             break
     return Frame(index, src.name, src.obj_id, obs.rgb, obs.depth, K, mesh, T_gt, src.points,
-                 src.symmetries if symmetries else np.eye(4)[None], obs.occlusion, visib)
+                 src.symmetries if symmetries else np.eye(4)[None], obs.occlusion, visib, obs.visible.copy())
 
 
 def make_frames(sources: Sequence[MeshSource], n: int, seed: int, progress: bool = True,

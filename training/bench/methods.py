@@ -24,7 +24,7 @@ from scflow2.render import render
 
 from ..scene import SceneConfig
 from .frames import Frame
-from .protocol import DEFAULT_METHODS, GICP_EPSILON, ICP_METHODS
+from .protocol import DEFAULT_METHODS, EXTRA_METHODS, GICP_EPSILON, ICP_METHODS
 
 PoseOut = Union[np.ndarray, tuple]
 Method = Callable[[Frame, np.ndarray], PoseOut]
@@ -41,13 +41,14 @@ class Scflow2Method:
     reuses them and reports their time."""
 
     def __init__(self, model_dir: str | Path | None = None, iterations: int | None = None, threads: int | None = None,
-                 refiner=None, config=None):
+                 refiner=None, config=None, use_mask: bool = False):
         from scflow2 import PoseRefiner, RefinerConfig, default_model_dir
 
         self.model_dir = Path(model_dir) if model_dir is not None else default_model_dir()
         self.refiner = refiner if refiner is not None else PoseRefiner.from_onnx(
             self.model_dir, threads=threads, config=config or RefinerConfig())
         self.iterations = iterations
+        self.use_mask = use_mask  # pass the frame's ground-truth visible mask (an oracle detector's)
         self._memo: dict = {}
         self.outcomes: dict[int, list[tuple[str, str]]] = {}  # level (deg) -> [(chosen, status)]
 
@@ -55,7 +56,8 @@ class Scflow2Method:
         key = (id(frame), np.asarray(T0, np.float64).tobytes(), self.iterations)
         if key not in self._memo:
             t0 = time.perf_counter()
-            res = self.refiner.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0, iterations=self.iterations)
+            res = self.refiner.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0, iterations=self.iterations,
+                                      mask=frame.mask if self.use_mask else None)
             dt = time.perf_counter() - t0
             level = int(round(rotation_angle_deg(T0[:3, :3] @ frame.T_gt[:3, :3].T)))
             self.outcomes.setdefault(level, []).append((res.chosen, res.status.value))
@@ -178,11 +180,12 @@ def chain(first: Method, second: Method) -> Method:
 def build_methods(names: Sequence[str], model_dir: str | Path | None = None, iterations: int | None = None,
                   icp_kwargs: dict | None = None) -> dict[str, Method]:
     """Standard methods by name: initial, network, polish, polish+register, scflow2-no-rescue,
-    scflow2, scflow2-2pass, icp, gicp, scflow2+icp. ICP rows are
+    scflow2, scflow2+mask (given the ground truth's visible mask), scflow2-2pass, icp, gicp,
+    scflow2+icp. ICP rows are
     skipped with a warning when open3d cannot be imported."""
-    unknown = [n for n in names if n not in DEFAULT_METHODS]
+    unknown = [n for n in names if n not in DEFAULT_METHODS + EXTRA_METHODS]
     if unknown:
-        raise ValueError(f"unknown methods {unknown}; choose from {list(DEFAULT_METHODS)} (or pass callables)")
+        raise ValueError(f"unknown methods {unknown}; choose from {list(DEFAULT_METHODS + EXTRA_METHODS)} (or pass callables)")
     out: dict[str, Method] = {}
     sf = None
     icp_ok = True
@@ -207,6 +210,8 @@ def build_methods(names: Sequence[str], model_dir: str | Path | None = None, ite
             out[n] = Scflow2Method(model_dir, iterations=0)
         elif n == "scflow2-no-rescue":  # the default pipeline without the multi-start rescue and the turn check (hypotheses.py)
             out[n] = Scflow2Method(model_dir, iterations, config=RefinerConfig(hypotheses=HypothesisConfig(enabled=False)))
+        elif n == "scflow2+mask":  # the default pipeline given the frame's ground-truth visible mask (refine(mask=))
+            out[n] = Scflow2Method(model_dir, iterations, use_mask=True)
         elif n == "scflow2-2pass":  # two network passes (re-crop, re-render), then the depth stages
             out[n] = Scflow2Method(model_dir, iterations, config=RefinerConfig(passes=2))
         elif n in ("scflow2", "scflow2+icp"):

@@ -13,6 +13,8 @@ DEFAULT_N = 50
 # multi-start rescues); scflow2-no-rescue: the same without the multi-start rescue
 DEFAULT_METHODS = ("initial", "network", "polish", "polish+register", "scflow2-no-rescue", "scflow2", "scflow2-2pass", "icp", "gicp",
                    "scflow2+icp")
+# rows that run only when asked for (--methods): scflow2 given the ground truth's visible mask (an oracle detector)
+EXTRA_METHODS = ("scflow2+mask",)
 QUICK_METHODS = ("initial", "scflow2")
 ICP_METHODS = ("icp", "gicp", "scflow2+icp")
 SWEEP_ITERATIONS = (1, 2, 4, 6, 8)

@@ -31,7 +31,7 @@ from .frames import (
 )
 from .methods import Method, Scflow2Method, build_methods, initial_method
 from .protocol import (
-    ADD_THRESHOLD, DEFAULT_METHODS, DEFAULT_N, DEGRADED_MARGIN, FULL_SIZE, LEVELS, N_BOOTSTRAP, QUICK_LEVELS,
+    ADD_THRESHOLD, DEFAULT_METHODS, EXTRA_METHODS, DEFAULT_N, DEGRADED_MARGIN, FULL_SIZE, LEVELS, N_BOOTSTRAP, QUICK_LEVELS,
     QUICK_METHODS, QUICK_N, SWEEP_ITERATIONS, SWEEP_LEVEL,
 )
 from .bop_eval import main_bop
@@ -238,7 +238,8 @@ def parse_args(argv: Sequence[str] | None = None, prog: str | None = None) -> ar
     p.add_argument("--n", type=int, default=None, help=f"instances per level (default {DEFAULT_N}; --quick {QUICK_N})")
     p.add_argument("--seed", type=int, default=0, help="base seed of frames and initial poses")
     p.add_argument("--levels", type=float, nargs="+", default=None, help=f"noise levels, deg = mm (default {LEVELS})")
-    p.add_argument("--methods", nargs="+", default=None, choices=DEFAULT_METHODS, help="rows (default: all)")
+    p.add_argument("--methods", nargs="+", default=None, choices=DEFAULT_METHODS + EXTRA_METHODS,
+                   help="rows (default: all but scflow2+mask, which is given the ground truth's visible mask)")
     p.add_argument("--model", type=Path, default=None, help="scflow2 model folder (default: the bundled model)")
     p.add_argument("--iterations", type=int, default=None, help="scflow2 iterations (default: the model's)")
     p.add_argument("--meshes", nargs="+", default=None, help="mesh files to use instead of the validation zoo")

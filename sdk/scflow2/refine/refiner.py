@@ -20,7 +20,7 @@ from ..errors import InputError
 from ..geometry.camera import scale_intrinsics
 from ..geometry.se3 import make_pose, rotation_angle_deg, se3_inverse
 from ..render import Light, PreparedMesh, RenderResult, render, render_strided, subsample
-from ..validate import check_depth, check_in_front, check_K, check_pose, check_rgb
+from ..validate import check_depth, check_in_front, check_K, check_mask, check_pose, check_rgb
 from .crop import crop_box_from_pose, warp_depth, warp_rgb
 from .graphs import Graphs
 from .hypotheses import HypothesisConfig, rotated_starts, shifted_starts, turned_poses
@@ -28,6 +28,7 @@ from .induced_flow import pose_induced_flow, reference_projection
 from .inputs import crop_inputs, grid_depth_from_crop
 from .manifest import load_manifest
 from .polish import PolishConfig, PolishStatus, _moved, polish_pose
+from .recentre import mask_coverage, recentre_on_mask
 from .register import RegisterConfig, register_pose
 from .pose_update import POSE_UPDATE_MODES, compose_pose, relative_field
 from .score import pose_score
@@ -124,6 +125,10 @@ class RefinerConfig:
     # ... only when the best candidate moved some point of the object's box further than this x
     # the diameter from the initial pose (closer, its own polish stands for both)
     polish_initial_min_move: float = 0.05
+    # with a mask (refine(..., mask=)): re-centre the initial pose on it (recentre.py) when its
+    # silhouette covers less than this fraction of the mask (0: never); the pipeline then starts
+    # from the re-centred pose (session 13: tuning seeds, ground-truth masks, benchmarks/hypotheses.md)
+    mask_recentre_below: float = 0.5
     guard: bool = True  # keep the initial pose when the refined one is implausible
     # The guard's reach: a pose whose centre moved outside an ellipsoid about the initial centre
     # is rejected; its semi-axes are guard_far_shift_diameters x the diameter across the viewing
@@ -175,6 +180,8 @@ class RefinerConfig:
             raise InputError(f"RefinerConfig.guard_far_shift_diameters must be in (0, 10] (diameters), got {self.guard_far_shift_diameters}.")
         if not 0.0 <= self.guard_max_depth_shift <= 1.0:
             raise InputError(f"RefinerConfig.guard_max_depth_shift must be in [0, 1] (x the initial distance), got {self.guard_max_depth_shift}.")
+        if not 0.0 <= self.mask_recentre_below <= 1.0:
+            raise InputError(f"RefinerConfig.mask_recentre_below must be a fraction in [0, 1] (of the mask's pixels), got {self.mask_recentre_below}.")
         if not 0.0 <= self.polish_refined_below <= 1.0:
             raise InputError(f"RefinerConfig.polish_refined_below must be a score in [0, 1], got {self.polish_refined_below}.")
         if not 0.0 <= self.polish_tolerance <= 1.0:
@@ -208,7 +215,9 @@ class RefineResult:
     the network's own confidence after its last iteration (mean Gauss-Newton weight over the
     valid grid cells, in (0, 1);
     None when the network did not run or the model has no confidence output); timings_ms:
-    per stage."""
+    per stage; recentred: the initial pose was re-centred on the given mask before refinement
+    (RefinerConfig.mask_recentre_below; poses[0] and the "initial" candidate are then the
+    re-centred pose, initial_pose stays the input)."""
 
     pose: np.ndarray
     initial_pose: np.ndarray
@@ -219,6 +228,7 @@ class RefineResult:
     timings_ms: dict[str, float] = field(default_factory=dict)
     message: str = ""  # why, when status is not OK
     confidence: float | None = None
+    recentred: bool = False
 
 
 @dataclass
@@ -304,30 +314,46 @@ class PoseRefiner:
                          K_grid, K_crop, depth_crop, ren, status)
 
     # -- the loop -----------------------------------------------------------------------
-    def refine(self, rgb, depth, K, mesh, pose, *, iterations: int | None = None) -> RefineResult:
+    def refine(self, rgb, depth, K, mesh, pose, *, iterations: int | None = None, mask=None) -> RefineResult:
         """rgb: (H, W, 3) uint8 RGB; depth: (H, W) float32 metres, 0 = invalid; K: (3, 3);
-        mesh: trimesh.Trimesh (metres) | path | PreparedMesh; pose: (4, 4) T_cam_obj metres."""
-        return self.refine_many(rgb, depth, K, [mesh], [pose], iterations=iterations)[0]
+        mesh: trimesh.Trimesh (metres) | path | PreparedMesh; pose: (4, 4) T_cam_obj metres;
+        mask: optional (H, W) bool of the object's visible pixels (a detector's or segmenter's),
+        used to re-centre an initial pose that misses it (RefinerConfig.mask_recentre_below)."""
+        return self.refine_many(rgb, depth, K, [mesh], [pose], iterations=iterations, masks=[mask])[0]
 
-    def refine_many(self, rgb, depth, K, meshes, poses, *, iterations: int | None = None) -> list[RefineResult]:
+    def refine_many(self, rgb, depth, K, meshes, poses, *, iterations: int | None = None, masks=None) -> list[RefineResult]:
         """Several objects of one frame, batched through the graphs. meshes, poses: sequences
-        of equal length (one mesh and one initial pose per object)."""
+        of equal length (one mesh and one initial pose per object); masks: None, or one (H, W)
+        bool mask (or None) per object (see refine)."""
         t = {"start": time.perf_counter()}
         rgb = check_rgb(rgb)
         depth = check_depth(depth, rgb.shape[:2])
         K = check_K(K)
         if len(meshes) != len(poses) or not len(poses):
             raise InputError(f"meshes and poses must be non-empty and of equal length, got {len(meshes)} and {len(poses)}.")
+        if masks is not None and len(masks) != len(poses):
+            raise InputError(f"masks must be None or one mask (or None) per pose, got {len(masks)} for {len(poses)} poses.")
+        masks = [None if m is None else check_mask(m, rgb.shape[:2], f"masks[{i}]") for i, m in enumerate(masks or [None] * len(poses))]
         n_iter = self._iterations(iterations)
-        P0s = [check_pose(p, f"poses[{i}]") for i, p in enumerate(poses)]
-        for i, P in enumerate(P0s):
+        inputs = [check_pose(p, f"poses[{i}]") for i, p in enumerate(poses)]
+        for i, P in enumerate(inputs):
             check_in_front(P, f"poses[{i}]")
         # work on bounding-box-centred meshes (as in training); convert back at the end
         centred = [self.prepare_mesh(m).centred for m in meshes]
         prepared_meshes = [m for m, _ in centred]
         to_centred = [make_pose(np.eye(3), c) for _, c in centred]  # T_obj_centred
-        P0s = [P @ C for P, C in zip(P0s, to_centred)]
+        P0s = [P @ C for P, C in zip(inputs, to_centred)]
         t["mesh"] = time.perf_counter()
+        recentred = [False] * len(P0s)
+        for i, (m, M) in enumerate(zip(prepared_meshes, masks)):  # a pose that misses its mask starts on it
+            if M is not None and mask_coverage(m, K, P0s[i], M) < self.config.mask_recentre_below:
+                Q = recentre_on_mask(m, K, P0s[i], depth, M)
+                try:  # (a re-centred pose that cannot be cropped, e.g. partly behind the camera: keep the input)
+                    crop_box_from_pose(m, K, Q, self.config.rho, self.manifest.crop_size)
+                    P0s[i], recentred[i] = Q, True
+                except InputError:
+                    pass
+        t["mask"] = time.perf_counter()
         preps = [self._prepare(rgb, depth, K, m, P) for m, P in zip(prepared_meshes, P0s)]
         t["crop_render"] = time.perf_counter()
         stage = _new_stage()
@@ -348,13 +374,14 @@ class PoseRefiner:
         results = []
         for i, p in enumerate(preps):
             status, pose, score, chosen, t_sel = picks[i]
-            timings = {"mesh_prepare": (t["mesh"] - t["start"]) * 1e3, "crop_render": (t["crop_render"] - t["mesh"]) * 1e3,
+            timings = {"mesh_prepare": (t["mesh"] - t["start"]) * 1e3, "crop_render": (t["crop_render"] - t["mask"]) * 1e3,
+                       **({"mask_ms": (t["mask"] - t["mesh"]) * 1e3} if any(M is not None for M in masks) else {}),
                        **{k: v * 1e3 for k, v in stage.items()}, **t_sel}
             timings["total"] = (time.perf_counter() - t["start"]) * 1e3
             back = se3_inverse(to_centred[i])
             message = p.message or ("" if status is p.status else self._guard_reason)
-            results.append(RefineResult(pose @ back, P0s[i] @ back, [T @ back for T in trajectories[i]], status, score,
-                                        chosen, timings, message, confidences[i][-1] if confidences[i] else None))
+            results.append(RefineResult(pose @ back, inputs[i], [T @ back for T in trajectories[i]], status, score,
+                                        chosen, timings, message, confidences[i][-1] if confidences[i] else None, recentred[i]))
         return results
 
     def _select(self, mesh: PreparedMesh, p: _Prepared, P0: np.ndarray, proposals: list[tuple],
