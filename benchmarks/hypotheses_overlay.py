@@ -1,11 +1,13 @@
-"""Picture of the multi-start rescue (or of the turn check): paper-jitter frames where the refiner
+"""Picture of the multi-start rescue (or of the turn check, or of the re-centring on a mask): paper-jitter frames where the refiner
 without it ends in a wrong rotation basin and the default (with it) does not. Contours: ground truth
 (blue), initial (red), without it (orange), default scflow2 (green, drawn last), each panel cropped
 around the object; the scores are the refiner's (score.pose_score).
 
-    python benchmarks/hypotheses_overlay.py [N_FRAMES] [OUT.png] [rescue|turn] [SEED]
+    python benchmarks/hypotheses_overlay.py [N_FRAMES] [OUT.png] [rescue|turn|mask] [SEED]
     (defaults 64, benchmarks/hypotheses_overlay.png, rescue, 0; the turn check's picture:
-     python benchmarks/hypotheses_overlay.py 128 benchmarks/turn_check_overlay.png turn 4)
+     python benchmarks/hypotheses_overlay.py 128 benchmarks/turn_check_overlay.png turn 4;
+     the re-centring on a mask (the frame's ground-truth visible mask, "without it" = no mask):
+     python benchmarks/hypotheses_overlay.py 128 benchmarks/mask_recentre_overlay.png mask 4)
 """
 
 import sys
@@ -29,17 +31,20 @@ def main(n: int = 64, out: str = "benchmarks/hypotheses_overlay.png", mode: str 
     frames = make_frames(zoo_sources(registry_cache=Path("cache/meshes")), n, seed=seed, progress=False)
     on = PoseRefiner.from_onnx(default_model_dir())
     hyp_off, chosen, label = {"rescue": (HypothesisConfig(enabled=False), "hypothesis", "no rescue"),
-                              "turn": (HypothesisConfig(turn_deg=0.0), "turned", "no turn check")}[mode]
+                              "turn": (HypothesisConfig(turn_deg=0.0), "turned", "no turn check"),
+                              "mask": (HypothesisConfig(), None, "no mask")}[mode]
     off = PoseRefiner.from_onnx(default_model_dir(), config=RefinerConfig(hypotheses=hyp_off))
     panels = []
     for f in frames:
         T0 = jitter_pose(np.random.default_rng([seed, sweep.PAPER_JITTER_TAG, f.index]), f.T_gt, SampleConfig())
-        a, b = off.refine(f.rgb, f.depth, f.K, f.mesh, T0), on.refine(f.rgb, f.depth, f.K, f.mesh, T0)
+        a = off.refine(f.rgb, f.depth, f.K, f.mesh, T0)
+        b = on.refine(f.rgb, f.depth, f.K, f.mesh, T0, mask=f.mask if mode == "mask" else None)
         ok = lambda T: evaluate_pose(f, T)["add_m"] < 0.1 * f.diameter  # noqa: E731
-        if b.chosen != chosen or ok(a.pose) or not ok(b.pose):
+        fired = b.recentred if mode == "mask" else b.chosen == chosen
+        if not fired or ok(a.pose) or not ok(b.pose):
             continue
         layers = [(f.mesh, f.T_gt, GT_BGR, "ground truth"), (f.mesh, T0, BEFORE_BGR, "initial"),
-                  (f.mesh, a.pose, NO_RESCUE_BGR, f"{label} ({a.score:.2f})"), (f.mesh, b.pose, AFTER_BGR, f"scflow2 ({b.score:.2f})")]
+                  (f.mesh, a.pose, NO_RESCUE_BGR, f"{label} ({a.score:.2f})"), (f.mesh, b.pose, AFTER_BGR, f"scflow2{' + mask' if mode == 'mask' else ''} ({b.score:.2f})")]
         crop = draw_overlay(f.rgb, f.K, layers, title=f.name, crop_side=SIDE)
         panels.append(crop)
         if len(panels) == PANELS:
