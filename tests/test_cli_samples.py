@@ -122,6 +122,7 @@ def test_refine_bop_on_real_frame(tmp_path):
 SAMPLES = [
     ("refine_synthetic.py", []),
     ("refine_many_objects.py", []),
+    ("refine_with_mask.py", []),
     ("refine_lmo_frame.py", ["--data", str(LMO_DIR)]),
     ("refine_bop_file.py", ["--dataset", str(LMO_DIR), "--results", str(LMO_DIR / "inits" / "megapose_lmo_scene2_im3.csv")]),
 ]
