@@ -115,7 +115,7 @@ class Frame:
     symmetries: np.ndarray
     occlusion: float
     visib_fract: float
-    mask: np.ndarray | None = None  # (H, W) bool visible object pixels (the ground truth's; None: not kept)
+    mask: np.ndarray | None = None
 
     @property
     def size(self) -> tuple[int, int]:

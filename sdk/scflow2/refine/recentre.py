@@ -16,32 +16,36 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..render import PreparedMesh, render_strided
+from ..render import PreparedMesh, RenderResult, render_strided
+
+MASK_STRIDE = 4  # the silhouette is rendered on every 4th pixel (160 x 120 rays for 640 x 480)
 
 
-def mask_coverage(mesh: PreparedMesh, K: np.ndarray, T_cam_obj: np.ndarray, mask: np.ndarray, stride: int = 4) -> float:
+def mask_coverage(mesh: PreparedMesh, K: np.ndarray, T_cam_obj: np.ndarray, mask: np.ndarray, stride: int = MASK_STRIDE,
+                  ren: RenderResult | None = None) -> float:
     """The fraction in [0, 1] of the mask's pixels ((H, W) bool) that the model's silhouette at
     T_cam_obj covers, on every stride-th pixel (1 where the mask has no pixel at that stride).
     Not the IoU: an occluded object's visible mask lies inside its silhouette at the right pose
     (coverage ~1) but fills only part of it (a low IoU); triggering on the IoU re-centred such
-    poses and cost the small-noise sweep (benchmarks/hypotheses.md, session 13)."""
-    ren = render_strided(mesh, K, T_cam_obj, mask.shape, stride)
+    poses and cost the small-noise sweep (benchmarks/hypotheses.md, session 13). ren: the
+    render_strided(mesh, K, T_cam_obj, mask.shape, stride) of the caller, if it has one."""
+    ren = ren if ren is not None else render_strided(mesh, K, T_cam_obj, mask.shape, stride)
     ms = mask[::stride, ::stride]
     n = int(ms.sum())
     return float((ren.mask & ms).sum()) / n if n else 1.0
 
 
 def recentre_on_mask(mesh: PreparedMesh, K: np.ndarray, T_cam_obj: np.ndarray, depth: np.ndarray, mask: np.ndarray,
-                     stride: int = 4) -> np.ndarray:
+                     stride: int = MASK_STRIDE, ren: RenderResult | None = None) -> np.ndarray:
     """T_cam_obj moved (rotation kept) so that the silhouette's centroid (image pixels) goes to
     the mask's and the silhouette's median rendered depth to the median valid observed depth in
     the mask (unchanged depth when the mask has no valid depth). depth: (H, W) float32 metres,
     0 = invalid; mask: (H, W) bool with at least one pixel. A pose whose silhouette misses the
     image at this stride is moved by its centre's projection instead (the centre goes to the
-    mask's centroid)."""
+    mask's centroid). ren: as in mask_coverage."""
     T = np.asarray(T_cam_obj, np.float64)
     K = np.asarray(K, np.float64)
-    ren = render_strided(mesh, K, T, mask.shape, stride)
+    ren = ren if ren is not None else render_strided(mesh, K, T, mask.shape, stride)
     c = T[:3, 3]
     uc = (K @ c)[:2] / c[2]
     vm, um = np.nonzero(mask)

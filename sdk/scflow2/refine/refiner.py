@@ -28,7 +28,7 @@ from .induced_flow import pose_induced_flow, reference_projection
 from .inputs import crop_inputs, grid_depth_from_crop
 from .manifest import load_manifest
 from .polish import PolishConfig, PolishStatus, _moved, polish_pose
-from .recentre import mask_coverage, recentre_on_mask
+from .recentre import MASK_STRIDE, mask_coverage, recentre_on_mask
 from .register import RegisterConfig, register_pose
 from .pose_update import POSE_UPDATE_MODES, compose_pose, relative_field
 from .score import pose_score
@@ -344,15 +344,7 @@ class PoseRefiner:
         to_centred = [make_pose(np.eye(3), c) for _, c in centred]  # T_obj_centred
         P0s = [P @ C for P, C in zip(inputs, to_centred)]
         t["mesh"] = time.perf_counter()
-        recentred = [False] * len(P0s)
-        for i, (m, M) in enumerate(zip(prepared_meshes, masks)):  # a pose that misses its mask starts on it
-            if M is not None and mask_coverage(m, K, P0s[i], M) < self.config.mask_recentre_below:
-                Q = recentre_on_mask(m, K, P0s[i], depth, M)
-                try:  # (a re-centred pose that cannot be cropped, e.g. partly behind the camera: keep the input)
-                    crop_box_from_pose(m, K, Q, self.config.rho, self.manifest.crop_size)
-                    P0s[i], recentred[i] = Q, True
-                except InputError:
-                    pass
+        recentred = self._recentre(prepared_meshes, K, depth, P0s, masks)
         t["mask"] = time.perf_counter()
         preps = [self._prepare(rgb, depth, K, m, P) for m, P in zip(prepared_meshes, P0s)]
         t["crop_render"] = time.perf_counter()
@@ -383,6 +375,25 @@ class PoseRefiner:
             results.append(RefineResult(pose @ back, inputs[i], [T @ back for T in trajectories[i]], status, score,
                                         chosen, timings, message, confidences[i][-1] if confidences[i] else None, recentred[i]))
         return results
+
+    def _recentre(self, meshes: list[PreparedMesh], K: np.ndarray, depth: np.ndarray, P0s: list[np.ndarray],
+                  masks: list[np.ndarray | None]) -> list[bool]:
+        """Re-centre (recentre.py) each initial pose whose silhouette covers less than
+        config.mask_recentre_below of its mask; P0s is updated in place. A re-centred pose that
+        cannot be cropped (e.g. partly behind the camera) is not used. -> recentred per object."""
+        out = [False] * len(P0s)
+        for i, (m, M) in enumerate(zip(meshes, masks)):
+            if M is None:
+                continue
+            ren = render_strided(m, K, P0s[i], M.shape, MASK_STRIDE)
+            if mask_coverage(m, K, P0s[i], M, ren=ren) < self.config.mask_recentre_below:
+                Q = recentre_on_mask(m, K, P0s[i], depth, M, ren=ren)
+                try:
+                    crop_box_from_pose(m, K, Q, self.config.rho, self.manifest.crop_size)
+                    P0s[i], out[i] = Q, True
+                except InputError:
+                    pass
+        return out
 
     def _select(self, mesh: PreparedMesh, p: _Prepared, P0: np.ndarray, proposals: list[tuple],
                 status: Status):
