@@ -55,3 +55,20 @@ def test_resume_is_exact_and_iterations_can_change(tmp_path):
     main(_args(tmp_path / "from_init", 5, "--init", str(straight / "last.pt")))
     d = _weights(tmp_path / "from_init" / "last.pt")
     assert d["step"] == 5 and d["config"]["train_iters"] == 4
+
+
+def test_rho_max_widens_the_training_crops_only(tmp_path, capsys):
+    from scflow2_training.model import ModelConfig
+    from scflow2_training.train import parse_args, sample_configs
+
+    assert parse_args(["--run", "r"]).rho_max == 1.25  # SampleConfig's default range
+    train_cfg, val_cfg = sample_configs(ModelConfig(), parse_args(["--run", "r", "--rho-max", "1.6"]))
+    assert train_cfg.rho_range == (1.0, 1.6) and val_cfg.rho_range == (1.0, 1.25)
+    assert train_cfg.crop_size == val_cfg.crop_size == ModelConfig().crop_size
+    for bad in ("1.0", "0.5", "9"):
+        with pytest.raises(SystemExit):
+            parse_args(["--run", "r", "--rho-max", bad])
+        assert "--rho-max must be in" in capsys.readouterr().err
+    main(_args(tmp_path / "wide", 2, "--rho-max", "1.8"))
+    ck = _weights(tmp_path / "wide" / "last.pt")
+    assert ck["step"] == 2 and ck["args"]["rho_max"] == "1.8"

@@ -90,12 +90,18 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--curriculum-samples", type=int, default=60_000)
     p.add_argument("--size-bias", type=float, default=0.0,
                    help="draw objects with probability ~ diameter^-bias (0: uniform; 1: twice as many under 80 mm)")
+    p.add_argument("--rho-max", type=float, default=SampleConfig.rho_range[1],
+                   help="training crops are rho x the object's projected extent, rho ~ U(1.0, RHO_MAX) "
+                        "(validation keeps the default range, so its figures stay comparable)")
     p.add_argument("--val-every", type=int, default=500)
     p.add_argument("--val-samples", type=int, default=64)
     p.add_argument("--ckpt-minutes", type=float, default=5.0)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    if not SampleConfig.rho_range[0] < args.rho_max <= 4.0:
+        p.error(f"--rho-max must be in ({SampleConfig.rho_range[0]}, 4] (crop side / object extent), got {args.rho_max}")
+    return args
 
 
 def _iteration_counts(args) -> dict:
@@ -109,6 +115,13 @@ def model_config(args) -> ModelConfig:
         scene_flow=not args.no_scene_flow, **_iteration_counts(args),
         depth_residual=DepthResidual.OFFICIAL_INVERSE if args.official_depth_residual else DepthResidual.METRIC,
     )
+
+
+def sample_configs(cfg: ModelConfig, args) -> tuple[SampleConfig, SampleConfig]:
+    """-> (training, validation) sample configs: the model's crop; --rho-max widens the training
+    crops only, so that validation figures stay comparable across runs."""
+    val_cfg = replace(SampleConfig(), crop_size=cfg.crop_size, stride=cfg.stride)
+    return replace(val_cfg, rho_range=(val_cfg.rho_range[0], args.rho_max)), val_cfg
 
 
 def lr_at(step: int, args) -> float:
@@ -175,7 +188,7 @@ def main(argv=None) -> None:
         print(f"resumed at step {step} from {last if last.exists() else args.init}")
     ddp = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
     train_zoo, val_zoo = build_zoo(args.zoo, args.seed, args.registry_cache)
-    scfg = replace(SampleConfig(), crop_size=cfg.crop_size, stride=cfg.stride)
+    scfg, val_cfg = sample_configs(cfg, args)
     cur = Curriculum(args.curriculum_start, args.curriculum_samples)
     ds = SyntheticPoseDataset(train_zoo, scfg, seed=args.seed * 1000 + rank, curriculum=cur, start=step * args.batch,
                               size_bias=args.size_bias)
@@ -222,7 +235,7 @@ def main(argv=None) -> None:
                 with open(args.run / "metrics.jsonl", "a") as f:
                     f.write(json.dumps(history[-1]) + "\n")
             if rank == 0 and step % args.val_every == 0:
-                v = validate(model, val_zoo, scfg, n=args.val_samples, iters=cfg.test_iters, device=device)
+                v = validate(model, val_zoo, val_cfg, n=args.val_samples, iters=cfg.test_iters, device=device)
                 history.append({"kind": "val", "step": step, **v, "time": time.time()})
                 with open(args.run / "metrics.jsonl", "a") as f:
                     f.write(json.dumps(history[-1]) + "\n")
