@@ -1,13 +1,15 @@
-"""Picture of the multi-start rescue (or of the turn check, or of the re-centring on a mask): paper-jitter frames where the refiner
+"""Picture of the multi-start rescue (or of the turn check, the re-centring on a mask, or the re-location on the
+depth edges): paper-jitter frames where the refiner
 without it ends in a wrong rotation basin and the default (with it) does not. Contours: ground truth
 (blue), initial (red), without it (orange), default scflow2 (green, drawn last), each panel cropped
 around the object; the scores are the refiner's (score.pose_score).
 
-    python benchmarks/hypotheses_overlay.py [N_FRAMES] [OUT.png] [rescue|turn|mask] [SEED]
+    python benchmarks/hypotheses_overlay.py [N_FRAMES] [OUT.png] [rescue|turn|mask|relocate] [SEED]
     (defaults 64, benchmarks/hypotheses_overlay.png, rescue, 0; the turn check's picture:
      python benchmarks/hypotheses_overlay.py 128 benchmarks/turn_check_overlay.png turn 4;
      the re-centring on a mask (the frame's ground-truth visible mask, "without it" = no mask):
-     python benchmarks/hypotheses_overlay.py 128 benchmarks/mask_recentre_overlay.png mask 4)
+     python benchmarks/hypotheses_overlay.py 128 benchmarks/mask_recentre_overlay.png mask 4;
+     the re-location: python benchmarks/hypotheses_overlay.py 128 benchmarks/relocate_overlay.png relocate 4)
 """
 
 import sys
@@ -30,10 +32,11 @@ PANELS, SIDE = 4, 320
 def main(n: int = 64, out: str = "benchmarks/hypotheses_overlay.png", mode: str = "rescue", seed: int = 0) -> None:
     frames = make_frames(zoo_sources(registry_cache=Path("cache/meshes")), n, seed=seed, progress=False)
     on = PoseRefiner.from_onnx(default_model_dir())
-    hyp_off, chosen, label = {"rescue": (HypothesisConfig(enabled=False), "hypothesis", "no rescue"),
-                              "turn": (HypothesisConfig(turn_deg=0.0), "turned", "no turn check"),
-                              "mask": (HypothesisConfig(), None, "no mask")}[mode]
-    off = PoseRefiner.from_onnx(default_model_dir(), config=RefinerConfig(hypotheses=hyp_off))
+    off_cfg, chosen, label = {"rescue": (RefinerConfig(hypotheses=HypothesisConfig(enabled=False)), "hypothesis", "no rescue"),
+                              "turn": (RefinerConfig(hypotheses=HypothesisConfig(turn_deg=0.0)), "turned", "no turn check"),
+                              "mask": (RefinerConfig(), None, "no mask"),
+                              "relocate": (RefinerConfig(relocate_below=0.0), "relocated", "no re-location")}[mode]
+    off = PoseRefiner.from_onnx(default_model_dir(), config=off_cfg)
     panels = []
     for f in frames:
         T0 = jitter_pose(np.random.default_rng([seed, sweep.PAPER_JITTER_TAG, f.index]), f.T_gt, SampleConfig())

@@ -321,8 +321,9 @@ def test_hypotheses_rescue_a_wrong_basin(frame):
     from scflow2.geometry import perturb_pose
 
     d = scflow2.default_model_dir()
-    on = PoseRefiner.from_onnx(d)
-    off = PoseRefiner.from_onnx(d, config=RefinerConfig(hypotheses=HypothesisConfig(enabled=False)))
+    # (without the re-location, which, run after a failed pipeline, also solves seed 17)
+    on = PoseRefiner.from_onnx(d, config=RefinerConfig(relocate_below=0.0))
+    off = PoseRefiner.from_onnx(d, config=RefinerConfig(hypotheses=HypothesisConfig(enabled=False), relocate_below=0.0))
     pm = on.prepare_mesh(frame.mesh)
     pts = pm.sample_points
     add = lambda T: np.linalg.norm(pts @ (T[:3, :3] - frame.T_gt[:3, :3]).T + (T[:3, 3] - frame.T_gt[:3, 3]), axis=1).mean()  # noqa: E731
@@ -350,7 +351,8 @@ def test_hypotheses_after_guard_rescue_a_pose_the_guard_rejected(frame, monkeypa
     for after in (False, True):
         ref = PoseRefiner.from_onnx(d, config=RefinerConfig(register=RegisterConfig(enabled=False),  # (it solves this start)
                                                             hypotheses=HypothesisConfig(after_guard=after, shift_diameters=0.3,
-                                                                                        turn_deg=0.0)))  # (its guard calls)
+                                                                                        turn_deg=0.0),  # (its guard calls)
+                                                            relocate_below=0.0))
         guard, calls = ref._guard, []
 
         def first_rejected(P0, P, diameter, status, confidence=None, guard=guard, calls=calls):

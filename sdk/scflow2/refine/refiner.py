@@ -30,6 +30,7 @@ from .manifest import load_manifest
 from .polish import PolishConfig, PolishStatus, _moved, polish_pose
 from .recentre import MASK_STRIDE, mask_coverage, recentre_on_mask
 from .register import RegisterConfig, register_pose
+from .relocate import relocation_masks
 from .pose_update import POSE_UPDATE_MODES, compose_pose, relative_field
 from .score import pose_score
 
@@ -129,6 +130,16 @@ class RefinerConfig:
     # silhouette covers less than this fraction of the mask (0: never); the pipeline then starts
     # from the re-centred pose (session 13: tuning seeds, ground-truth masks, benchmarks/hypotheses.md)
     mask_recentre_below: float = 0.5
+    # without a mask: an object whose returned pose still scores below relocate_below (0: never)
+    # is looked for on the depth image's edges (relocate.py: its silhouette's contour slid and
+    # scaled about the initial pose, within guard_far_shift_diameters); the whole pipeline runs
+    # again from each of the relocate_starts best placements (re-centred as on a mask), and the
+    # best result replaces the pose if it scores >= relocate_accept_min and beats it by
+    # select_margin, its centre inside the guard's ellipsoid about the initial pose
+    relocate_below: float = 0.5
+    relocate_starts: int = 3
+    relocate_accept_min: float = 0.6
+    relocate_rescue: bool = True  # the pipeline from the placements includes the multi-start rescue
     guard: bool = True  # keep the initial pose when the refined one is implausible
     # The guard's reach: a pose whose centre moved outside an ellipsoid about the initial centre
     # is rejected; its semi-axes are guard_far_shift_diameters x the diameter across the viewing
@@ -182,6 +193,12 @@ class RefinerConfig:
             raise InputError(f"RefinerConfig.guard_max_depth_shift must be in [0, 1] (x the initial distance), got {self.guard_max_depth_shift}.")
         if not 0.0 <= self.mask_recentre_below <= 1.0:
             raise InputError(f"RefinerConfig.mask_recentre_below must be a fraction in [0, 1] (of the mask's pixels), got {self.mask_recentre_below}.")
+        if not 0.0 <= self.relocate_below <= 1.0:
+            raise InputError(f"RefinerConfig.relocate_below must be a score in [0, 1] (0: never), got {self.relocate_below}.")
+        if not (isinstance(self.relocate_starts, int) and 1 <= self.relocate_starts <= 8):
+            raise InputError(f"RefinerConfig.relocate_starts must be an int in [1, 8], got {self.relocate_starts!r}.")
+        if not 0.0 <= self.relocate_accept_min <= 1.0:
+            raise InputError(f"RefinerConfig.relocate_accept_min must be a score in [0, 1], got {self.relocate_accept_min}.")
         if not 0.0 <= self.polish_refined_below <= 1.0:
             raise InputError(f"RefinerConfig.polish_refined_below must be a score in [0, 1], got {self.polish_refined_below}.")
         if not 0.0 <= self.polish_tolerance <= 1.0:
@@ -201,7 +218,7 @@ class RefinerConfig:
 
 
 # RefineResult.chosen values: which candidate was returned
-CHOSEN = ("initial", "polished initial", "network", "polished", "registered", "hypothesis", "turned")
+CHOSEN = ("initial", "polished initial", "network", "polished", "registered", "hypothesis", "turned", "relocated")
 
 
 @dataclass(frozen=True)
@@ -211,13 +228,15 @@ class RefineResult:
     depth/edge agreement in [0, 1] of the returned pose (score.pose_score); chosen: which
     candidate was returned (CHOSEN: "initial", "polished initial" (the initial pose's depth polish,
     with RefinerConfig.polish_initial), "network", "polished", "registered", "hypothesis":
-    the multi-start rescue's pose, or "turned": the turn check's, hypotheses.py); confidence:
+    the multi-start rescue's pose, "turned": the turn check's, hypotheses.py, or "relocated": the
+    pipeline's result from a pose re-located on the depth edges, relocate.py); confidence:
     the network's own confidence after its last iteration (mean Gauss-Newton weight over the
     valid grid cells, in (0, 1);
     None when the network did not run or the model has no confidence output); timings_ms:
     per stage; recentred: the initial pose was re-centred on the given mask before refinement
     (RefinerConfig.mask_recentre_below; poses[0] and the "initial" candidate are then the
-    re-centred pose, initial_pose stays the input)."""
+    re-centred pose, initial_pose stays the input). For a "relocated" pose, poses are those of
+    the pipeline's run from the re-located start (poses[0] is that start)."""
 
     pose: np.ndarray
     initial_pose: np.ndarray
@@ -346,35 +365,85 @@ class PoseRefiner:
         t["mesh"] = time.perf_counter()
         recentred = self._recentre(prepared_meshes, K, depth, P0s, masks)
         t["mask"] = time.perf_counter()
-        preps = [self._prepare(rgb, depth, K, m, P) for m, P in zip(prepared_meshes, P0s)]
-        t["crop_render"] = time.perf_counter()
-        stage = _new_stage()
-        trajectories, confidences = self._network(rgb, depth, K, prepared_meshes, preps, n_iter, self.config.passes, stage,
-                                                  self.config.repass_min_move)
-        picks = []
-        for i, p in enumerate(preps):  # guard, then score / polish / register (section 2, step 7)
-            conf = confidences[i][-1] if confidences[i] else None
-            pose, status, why = self._guard(P0s[i], trajectories[i][-1], prepared_meshes[i].diameter, p.status, conf)
-            if why in ("rotated", "confidence") and self._depth_supports(prepared_meshes[i], p, trajectories[i][-1]):
-                pose, status = trajectories[i][-1].copy(), p.status
-            far = status is Status.OK and self._shift_ratio(P0s[i], pose, prepared_meshes[i].diameter, sphere=True) > 1.0
-            floor = self.config.guard_depth_shift_min_score if far else 0.0  # (see guard_max_depth_shift)
-            picks.append((status, *self._select(prepared_meshes[i], p, P0s[i], [("network", pose, floor)], status)))
-        if n_iter:
-            self._hypotheses(rgb, depth, K, prepared_meshes, preps, P0s, picks, n_iter)
-        self._turns(prepared_meshes, preps, P0s, picks)
+        preps, picks, trajectories, confidences, stage = self._pipeline(rgb, depth, K, prepared_meshes, P0s, n_iter)
+        relocated = self._relocate(rgb, depth, K, prepared_meshes, P0s, picks, masks, n_iter)
         results = []
         for i, p in enumerate(preps):
             status, pose, score, chosen, t_sel = picks[i]
-            timings = {"mesh_prepare": (t["mesh"] - t["start"]) * 1e3, "crop_render": (t["crop_render"] - t["mask"]) * 1e3,
+            traj, conf = relocated.get(i, (trajectories[i], confidences[i]))
+            timings = {"mesh_prepare": (t["mesh"] - t["start"]) * 1e3,
                        **({"mask_ms": (t["mask"] - t["mesh"]) * 1e3} if any(M is not None for M in masks) else {}),
                        **{k: v * 1e3 for k, v in stage.items()}, **t_sel}
             timings["total"] = (time.perf_counter() - t["start"]) * 1e3
             back = se3_inverse(to_centred[i])
-            message = p.message or ("" if status is p.status else self._guard_reason)
-            results.append(RefineResult(pose @ back, inputs[i], [T @ back for T in trajectories[i]], status, score,
-                                        chosen, timings, message, confidences[i][-1] if confidences[i] else None, recentred[i]))
+            message = "" if i in relocated else p.message or ("" if status is p.status else self._guard_reason)
+            results.append(RefineResult(pose @ back, inputs[i], [T @ back for T in traj], status, score,
+                                        chosen, timings, message, conf[-1] if conf else None, recentred[i]))
         return results
+
+    def _pipeline(self, rgb, depth, K, meshes: list[PreparedMesh], P0s: list[np.ndarray], n_iter: int, rescue: bool = True):
+        """Section 2 for bounding-box-centred meshes and their initial poses: crop and render,
+        the network (batched), then per object the guard and selection, the multi-start rescue
+        (if rescue) and the turn check. -> (preps, picks: (status, pose, score, chosen,
+        timings_ms) per object, trajectories, confidences, stage timings in seconds)."""
+        t0 = time.perf_counter()
+        preps = [self._prepare(rgb, depth, K, m, P) for m, P in zip(meshes, P0s)]
+        stage = {"crop_render": time.perf_counter() - t0, **_new_stage()}
+        trajectories, confidences = self._network(rgb, depth, K, meshes, preps, n_iter, self.config.passes, stage,
+                                                  self.config.repass_min_move)
+        picks = []
+        for i, p in enumerate(preps):  # guard, then score / polish / register (section 2, step 7)
+            conf = confidences[i][-1] if confidences[i] else None
+            pose, status, why = self._guard(P0s[i], trajectories[i][-1], meshes[i].diameter, p.status, conf)
+            if why in ("rotated", "confidence") and self._depth_supports(meshes[i], p, trajectories[i][-1]):
+                pose, status = trajectories[i][-1].copy(), p.status
+            far = status is Status.OK and self._shift_ratio(P0s[i], pose, meshes[i].diameter, sphere=True) > 1.0
+            floor = self.config.guard_depth_shift_min_score if far else 0.0  # (see guard_max_depth_shift)
+            picks.append((status, *self._select(meshes[i], p, P0s[i], [("network", pose, floor)], status)))
+        if n_iter and rescue:
+            self._hypotheses(rgb, depth, K, meshes, preps, P0s, picks, n_iter)
+        self._turns(meshes, preps, P0s, picks)
+        return preps, picks, trajectories, confidences, stage
+
+    def _relocate(self, rgb, depth, K, meshes: list[PreparedMesh], P0s: list[np.ndarray], picks: list[tuple],
+                  masks: list[np.ndarray | None], n_iter: int) -> dict[int, tuple[list[np.ndarray], list[float]]]:
+        """Re-location (relocate.py), last: for each object given no mask whose pick (status OK or
+        DIVERGED) scores below config.relocate_below, place its initial silhouette on the depth
+        edges, re-centre the initial pose on each of the config.relocate_starts best placements
+        (recentre_on_mask) and run the pipeline from there (all starts of the object batched);
+        the best-scoring result with status OK replaces the pick if it scores >=
+        max(relocate_accept_min, pick + select_margin) and its centre lies inside the guard's
+        ellipsoid about the initial pose. Updates picks in place. -> {object: (its trajectory,
+        confidences)} for the objects whose pose was replaced."""
+        cfg, out = self.config, {}
+        if not (cfg.relocate_below and cfg.select_by_score and n_iter):
+            return out
+        for i, (status, pose, score, chosen, t_sel) in enumerate(picks):
+            if masks[i] is not None or status not in (Status.OK, Status.DIVERGED) or score >= cfg.relocate_below:
+                continue
+            t0, m = time.perf_counter(), meshes[i]
+            starts = []
+            for _, M in relocation_masks(m, K, P0s[i], depth, cfg.relocate_starts, cfg.guard_far_shift_diameters):
+                Q = recentre_on_mask(m, K, P0s[i], depth, M)
+                try:
+                    crop_box_from_pose(m, K, Q, cfg.rho, self.manifest.crop_size)
+                    starts.append(Q)
+                except InputError:  # (e.g. moved behind the camera)
+                    pass
+            best = None
+            if starts:
+                _, subs, trajs, confs, _ = self._pipeline(rgb, depth, K, [m] * len(starts), starts, n_iter, cfg.relocate_rescue)
+                for k, (st, P, s, _, _) in enumerate(subs):
+                    if (st is Status.OK and s >= max(cfg.relocate_accept_min, score + cfg.select_margin)
+                            and self._shift_ratio(P0s[i], P, m.diameter) <= 1.0 and (best is None or s > subs[best][2])):
+                        best = k
+            t_rel = {"relocate_ms": (time.perf_counter() - t0) * 1e3}
+            if best is None:
+                picks[i] = (status, pose, score, chosen, {**t_sel, **t_rel})
+                continue
+            picks[i] = (Status.OK, subs[best][1], subs[best][2], "relocated", {**t_sel, **t_rel})
+            out[i] = (trajs[best], confs[best])
+        return out
 
     def _recentre(self, meshes: list[PreparedMesh], K: np.ndarray, depth: np.ndarray, P0s: list[np.ndarray],
                   masks: list[np.ndarray | None]) -> list[bool]:
