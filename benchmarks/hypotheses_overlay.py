@@ -9,7 +9,7 @@ around the object; the scores are the refiner's (score.pose_score).
      python benchmarks/hypotheses_overlay.py 128 benchmarks/turn_check_overlay.png turn 4;
      the re-centring on a mask (the frame's ground-truth visible mask, "without it" = no mask):
      python benchmarks/hypotheses_overlay.py 128 benchmarks/mask_recentre_overlay.png mask 4;
-     the re-location: python benchmarks/hypotheses_overlay.py 128 benchmarks/relocate_overlay.png relocate 4)
+     the re-location: python benchmarks/hypotheses_overlay.py 64 benchmarks/relocate_overlay.png relocate 3)
 """
 
 import sys

@@ -96,3 +96,20 @@ def test_a_mask_takes_precedence_over_the_relocation(refiner, frame):
 def test_relocate_settings_are_validated(kw, match):
     with pytest.raises(InputError, match=match):
         RefinerConfig(**kw)
+
+
+def test_relocate_rescue_runs_the_multi_start_rescue_in_the_relocated_pipelines(refiner, frame, monkeypatch):
+    """relocate_rescue False (the default): the rescue runs in the first pipeline only; True: in
+    the re-location's pipeline as well (its cost x ~6, the same recall on the tuning frames)."""
+    T = far_pose(frame)
+    for flag, expect in ((False, 1), (True, 2)):
+        ref = PoseRefiner(refiner.folder, refiner.graphs, refiner.manifest, RefinerConfig(relocate_rescue=flag))
+        calls, real = [], ref._hypotheses
+
+        def spy(*a, real=real, calls=calls, **k):
+            calls.append(1)
+            return real(*a, **k)
+
+        monkeypatch.setattr(ref, "_hypotheses", spy)
+        res = ref.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T)
+        assert res.chosen == "relocated" and len(calls) == expect

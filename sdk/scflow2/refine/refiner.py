@@ -135,11 +135,17 @@ class RefinerConfig:
     # scaled about the initial pose, within guard_far_shift_diameters); the whole pipeline runs
     # again from each of the relocate_starts best placements (re-centred as on a mask), and the
     # best result replaces the pose if it scores >= relocate_accept_min and beats it by
-    # select_margin, its centre inside the guard's ellipsoid about the initial pose
+    # select_margin, its centre inside the guard's ellipsoid about the initial pose. Session 14
+    # (benchmarks/hypotheses.md): paper jitter ADD < 0.1 d, tuning seeds 3 / 4 87.5 / 89.1 -> 92.2 /
+    # 90.6 %, seed 0 unchanged; held-out seeds 1 / 2 87.5 / 85.9 -> 90.6 / 89.1 %, none lost; below
+    # 0.3 gained less on seed 4, 0.6 / 0.7 the same as 0.5
     relocate_below: float = 0.5
     relocate_starts: int = 3
     relocate_accept_min: float = 0.6
-    relocate_rescue: bool = True  # the pipeline from the placements includes the multi-start rescue
+    # the pipeline from the placements runs the multi-start rescue too (True): the same recall on the
+    # tuning seeds 3 / 4 (paper jitter ADD < 0.1 d 92.2 / 90.6 % either way) at ~6x the cost of a
+    # re-location (LM-O's lost estimates: 2.6-3.1 s against 0.4 s each on a busy machine)
+    relocate_rescue: bool = False
     guard: bool = True  # keep the initial pose when the refined one is implausible
     # The guard's reach: a pose whose centre moved outside an ellipsoid about the initial centre
     # is rejected; its semi-axes are guard_far_shift_diameters x the diameter across the viewing
