@@ -119,6 +119,16 @@ def test_refine_bop_on_real_frame(tmp_path):
     assert (tmp_path / "ov" / "000002_000003.png").exists()
 
 
+def test_no_relocate_turns_the_relocation_off_for_refine_and_refine_bop():
+    from scflow2.cli import _model, build_parser
+
+    for cmd in (["refine", "--rgb", "a", "--depth", "b", "--K", "c", "--mesh", "d", "--pose", "e", "--out", "f"],
+                ["refine-bop", "--dataset", "a", "--results", "b", "--out", "c"]):
+        on, off = build_parser().parse_args(cmd), build_parser().parse_args(cmd + ["--no-relocate"])
+        assert not on.no_relocate and off.no_relocate
+        assert _model(on).config.relocate_below == 0.5 and _model(off).config.relocate_below == 0.0
+
+
 SAMPLES = [
     ("refine_synthetic.py", []),
     ("refine_many_objects.py", []),

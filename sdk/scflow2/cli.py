@@ -19,9 +19,10 @@ from .errors import Scflow2Error
 
 
 def _model(args):
-    from . import PoseRefiner, default_model_dir
+    from . import PoseRefiner, RefinerConfig, default_model_dir
 
-    return PoseRefiner.from_onnx(args.model or default_model_dir(), threads=args.threads)
+    config = RefinerConfig(relocate_below=0.0) if getattr(args, "no_relocate", False) else RefinerConfig()
+    return PoseRefiner.from_onnx(args.model or default_model_dir(), threads=args.threads, config=config)
 
 
 def _cmd_demo(args) -> int:
@@ -132,6 +133,12 @@ def _model_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--iterations", type=int, default=None, help="refinement iterations (default: the model's)")
 
 
+def _relocate_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--no-relocate", action="store_true",
+                   help="do not look for a lost object on the depth edges (RefinerConfig.relocate_below = 0): "
+                        "saves ~3 refines' time for each estimate the refiner cannot place, e.g. a wrong detection")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="scflow2", description="6D object pose refiner (SCFlow2-Lite).")
     parser.add_argument("--version", action="store_true", help="print the version and exit")
@@ -153,6 +160,7 @@ def build_parser() -> argparse.ArgumentParser:
                                   "detector's; re-centres an initial pose that misses it")
     p.add_argument("--out", required=True)
     _model_args(p)
+    _relocate_arg(p)
     p.set_defaults(func=_cmd_refine)
     p = sub.add_parser("refine-bop", help="refine every row of a BOP results CSV")
     p.add_argument("--dataset", required=True, help="BOP dataset root (holding test/ and models/)")
@@ -161,6 +169,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", default="test")
     p.add_argument("--overlays", help="folder for one before/after overlay PNG per image")
     _model_args(p)
+    _relocate_arg(p)
     p.set_defaults(func=_cmd_refine_bop)
     bench = sub.add_parser("bench", help="benchmarks").add_subparsers(dest="bench_command", required=True)
     p = bench.add_parser("render", help="median render time of a 128x128 crop and a 640x480 frame")
