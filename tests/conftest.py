@@ -98,3 +98,12 @@ def assert_trajectory_matches(sdk_poses: list, torch_poses: list, C: np.ndarray)
         assert np.abs(Ps[:3, 3] - Pt[:3, 3]).max() < 1e-5, k
         dR = Ps[:3, :3] @ Pt[:3, :3].T
         assert np.abs((dR - dR.T) / 2).max() < 1e-4, k  # angle to first order (trace is ill-conditioned)
+
+
+def far_pose(frame, dx=0.25, dz=0.2):
+    """The demo frame's ground truth moved dx across the view and dz along z (the demo object is
+    0.30 m across: about a diameter off; without help the refiner returns a pose ~0.3 m off)."""
+    T = frame.T_gt.copy()
+    T[0, 3] += dx
+    T[2, 3] += dz
+    return T

@@ -9,19 +9,13 @@ from scflow2 import InputError, PoseRefiner, RefinerConfig, Status
 from scflow2.refine.recentre import mask_coverage, recentre_on_mask
 from scflow2.render import render
 
+from conftest import far_pose
+
 
 @pytest.fixture(scope="module")
 def gt_mask(frame):
     return render(frame.mesh, frame.K, frame.T_gt, frame.depth.shape).mask
 
-
-def far_pose(frame, dx=0.25, dz=0.2):
-    """The ground truth moved dx across the view and dz along z (the demo object is 0.30 m
-    across: about a diameter off)."""
-    T = frame.T_gt.copy()
-    T[0, 3] += dx
-    T[2, 3] += dz
-    return T
 
 
 def test_mask_coverage_is_one_at_the_mask_pose_even_when_occluded_and_zero_far_from_it(frame, gt_mask):

@@ -9,14 +9,8 @@ from scflow2 import InputError, PoseRefiner, RefinerConfig, Status
 from scflow2.refine.relocate import depth_edges, relocation_masks
 from scflow2.render import render
 
+from conftest import far_pose
 
-def far_pose(frame, dx=0.25, dz=0.2):
-    """The demo frame's truth moved dx across the view and dz along z (0.30 m object: ~1.1
-    diameters off; without a mask the refiner returns a pose ~0.3 m off, scoring ~0.05)."""
-    T = frame.T_gt.copy()
-    T[0, 3] += dx
-    T[2, 3] += dz
-    return T
 
 
 def test_depth_edges_lie_on_depth_steps_and_hole_borders():

@@ -428,14 +428,9 @@ class PoseRefiner:
             if masks[i] is not None or status not in (Status.OK, Status.DIVERGED) or score >= cfg.relocate_below:
                 continue
             t0, m = time.perf_counter(), meshes[i]
-            starts = []
-            for _, M in relocation_masks(m, K, P0s[i], depth, cfg.relocate_starts, cfg.guard_far_shift_diameters):
-                Q = recentre_on_mask(m, K, P0s[i], depth, M)
-                try:
-                    crop_box_from_pose(m, K, Q, cfg.rho, self.manifest.crop_size)
-                    starts.append(Q)
-                except InputError:  # (e.g. moved behind the camera)
-                    pass
+            found = relocation_masks(m, K, P0s[i], depth, cfg.relocate_starts, cfg.guard_far_shift_diameters)
+            ren = render_strided(m, K, P0s[i], depth.shape, MASK_STRIDE) if found else None  # (one for all starts)
+            starts = [Q for Q in (recentre_on_mask(m, K, P0s[i], depth, M, ren=ren) for _, M in found) if self._croppable(m, K, Q)]
             best = None
             if starts:
                 _, subs, trajs, confs, _ = self._pipeline(rgb, depth, K, [m] * len(starts), starts, n_iter, cfg.relocate_rescue)
@@ -455,7 +450,7 @@ class PoseRefiner:
                   masks: list[np.ndarray | None]) -> list[bool]:
         """Re-centre (recentre.py) each initial pose whose silhouette covers less than
         config.mask_recentre_below of its mask; P0s is updated in place. A re-centred pose that
-        cannot be cropped (e.g. partly behind the camera) is not used. -> recentred per object."""
+        cannot be cropped is not used (_croppable). -> recentred per object."""
         out = [False] * len(P0s)
         for i, (m, M) in enumerate(zip(meshes, masks)):
             if M is None:
@@ -463,12 +458,18 @@ class PoseRefiner:
             ren = render_strided(m, K, P0s[i], M.shape, MASK_STRIDE)
             if mask_coverage(m, K, P0s[i], M, ren=ren) < self.config.mask_recentre_below:
                 Q = recentre_on_mask(m, K, P0s[i], depth, M, ren=ren)
-                try:
-                    crop_box_from_pose(m, K, Q, self.config.rho, self.manifest.crop_size)
+                if self._croppable(m, K, Q):
                     P0s[i], out[i] = Q, True
-                except InputError:
-                    pass
         return out
+
+    def _croppable(self, mesh: PreparedMesh, K: np.ndarray, T: np.ndarray) -> bool:
+        """Whether the refiner's crop can be made at T (not, e.g., for a pose partly behind the
+        camera): a moved initial pose that is not is not used."""
+        try:
+            crop_box_from_pose(mesh, K, T, self.config.rho, self.manifest.crop_size)
+            return True
+        except InputError:
+            return False
 
     def _select(self, mesh: PreparedMesh, p: _Prepared, P0: np.ndarray, proposals: list[tuple],
                 status: Status):

@@ -45,10 +45,9 @@ def depth_edges(depth: np.ndarray, step_rel: float = EDGE_STEP_REL) -> np.ndarra
     return edges | (near_hole & valid)
 
 
-def _contour(mask: np.ndarray, stride: int) -> np.ndarray:
-    """(N, 2) float image pixels (u, v) of the outer contour of a strided mask, at most
-    MAX_CONTOUR_POINTS, evenly spaced."""
-    cs, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+def _contour_points(cs: list[np.ndarray], stride: int) -> np.ndarray:
+    """(N, 2) float image pixels (u, v) of a strided mask's outer contours `cs` (OpenCV's), at
+    most MAX_CONTOUR_POINTS, evenly spaced."""
     if not cs:
         return np.zeros((0, 2))
     pts = np.concatenate([c[:, 0, :] for c in cs], 0).astype(np.float64) * stride
@@ -73,7 +72,8 @@ def relocation_masks(mesh: PreparedMesh, K: np.ndarray, T_cam_obj: np.ndarray, d
     T = np.asarray(T_cam_obj, np.float64)
     H, W = depth.shape
     ren = render_strided(mesh, K, T, (H, W), RELOCATE_STRIDE)
-    pts = _contour(ren.mask, RELOCATE_STRIDE)
+    cs, _ = cv2.findContours(ren.mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    pts = _contour_points(cs, RELOCATE_STRIDE)
     if len(pts) < 3:
         return []
     c = K @ T[:3, 3]
@@ -110,8 +110,12 @@ def relocation_masks(mesh: PreparedMesh, K: np.ndarray, T_cam_obj: np.ndarray, d
         q = c0 + s * (pts - c0)
         idx = ((np.rint(q[None, :, 1] + dv[:, None]).astype(np.int64) - origin[1]) * Wp
                + np.rint(q[None, :, 0] + du[:, None]).astype(np.int64) - origin[0])
-        n_in = inside[idx].sum(1)
-        cost = dist[idx].sum(1) / np.maximum(n_in, 1)
+        return mean_cost(idx)
+
+    def mean_cost(idx: np.ndarray) -> np.ndarray:
+        """Flat indices into the padded maps (..., points) -> cost per placement, flattened."""
+        n_in = inside[idx].sum(-1).ravel()
+        cost = dist[idx].sum(-1).ravel() / np.maximum(n_in, 1)
         return np.where(n_in >= MIN_INSIDE * len(pts), cost, np.inf)
 
     def grid_costs(s: float) -> np.ndarray:
@@ -119,10 +123,7 @@ def relocation_masks(mesh: PreparedMesh, K: np.ndarray, T_cam_obj: np.ndarray, d
         q = c0 + s * (pts - c0)
         u = np.rint(q[None, :, 0] + offs[:, None]).astype(np.int64) - origin[0]  # (offsets, points)
         v = np.rint(q[None, :, 1] + offs[:, None]).astype(np.int64) - origin[1]
-        idx = (v * Wp)[:, None, :] + u[None, :, :]
-        n_in = inside[idx].sum(-1).ravel()
-        cost = dist[idx].sum(-1).ravel() / np.maximum(n_in, 1)
-        return np.where(n_in >= MIN_INSIDE * len(pts), cost, np.inf)
+        return mean_cost((v * Wp)[:, None, :] + u[None, :, :])
 
     dv, du = (a.ravel() for a in np.meshgrid(offs, offs, indexing="ij"))
     found = []  # (cost, scale, du, dv) on the coarse grid
@@ -150,7 +151,6 @@ def relocation_masks(mesh: PreparedMesh, K: np.ndarray, T_cam_obj: np.ndarray, d
             h /= 2
         best[j] = (cost, s, ou, ov)
     best.sort(key=lambda b: b[0])
-    cs, _ = cv2.findContours(ren.mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
     out = []
     for cost, s, ou, ov in best:
         m = np.zeros((H, W), np.uint8)
