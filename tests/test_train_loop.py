@@ -72,3 +72,32 @@ def test_rho_max_widens_the_training_crops_only(tmp_path, capsys):
     main(_args(tmp_path / "wide", 2, "--rho-max", "1.8"))
     ck = _weights(tmp_path / "wide" / "last.pt")
     assert ck["step"] == 2 and ck["args"]["rho_max"] == "1.8"
+
+
+def _torchrun(run: Path, steps: int, *extra: str, timeout: float = 240.0):
+    """The training command under torchrun: two CPU ranks (gloo), as README's DDP line."""
+    import os
+    import subprocess
+    import sys
+
+    args = ["--run-dir", *_args(run, steps, *extra)[1:]]  # (torchrun's parser rejects --run: its --run-path)
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    return subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                           "-m", "scflow2_training.train", *args], env=env, capture_output=True, text=True, timeout=timeout)
+
+
+def test_ddp_on_two_cpu_ranks_trains_resumes_and_stops_together(tmp_path):
+    """DDP on the CPU (gloo): the default (Gauss-Newton) model leaves its pose head unused, which
+    stopped plain DDP at the second step; a time-boxed run must stop every rank at the same step
+    (a rank that went on would wait in the gradient all-reduce for ever: the timeout catches it)."""
+    run = tmp_path / "ddp"
+    r = _torchrun(run, 4)
+    assert r.returncode == 0, r.stderr[-3000:]
+    ck = _weights(run / "last.pt")
+    assert ck["step"] == 4
+    assert [h["step"] for h in ck["history"] if h["kind"] == "val"] == [2, 4]
+    assert all(torch.isfinite(v).all() for v in ck["model"].values())
+    r = _torchrun(run, 100_000, "--minutes", "0.1")  # resumes at 4, stops on the clock
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert 4 < _weights(run / "last.pt")["step"] < 100_000
+    assert "resumed at step 4" in r.stdout

@@ -68,7 +68,9 @@ def make_loader(ds: SyntheticPoseDataset, args, start: int) -> DataLoader:
 
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--run", type=Path, required=True, help="run folder (created or resumed)")
+    p.add_argument("--run", "--run-dir", dest="run", type=Path, required=True,
+                   help="run folder (created or resumed); under torchrun write --run-dir (torchrun's own parser "
+                        "rejects --run as an ambiguous abbreviation of its --run-path)")
     p.add_argument("--init", type=Path, help="start from this checkpoint when --run has none")
     p.add_argument("--steps", type=int, default=30_000, help="total steps of the schedule")
     p.add_argument("--minutes", type=float, default=None, help="stop after this many minutes")
@@ -161,6 +163,17 @@ def plot_curves(history: list, path: Path) -> None:
     plt.close(fig)
 
 
+def _should_stop(local: bool, world: int, device: torch.device) -> bool:
+    """One stop decision for all DDP ranks: True when any rank wants to stop (--minutes ran out,
+    SIGTERM). Ranks decide alone otherwise, and one that stops while another goes on to its next
+    step leaves that one waiting in DDP's gradient all-reduce for ever."""
+    if world == 1:
+        return local
+    flag = torch.tensor([1.0 if local else 0.0], device=device)  # (NCCL reduces CUDA tensors only)
+    torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
+    return bool(flag.item())
+
+
 def main(argv=None) -> None:
     args = parse_args(argv)
     if args.threads:
@@ -168,6 +181,8 @@ def main(argv=None) -> None:
     rank = int(os.environ.get("RANK", 0))
     world = int(os.environ.get("WORLD_SIZE", 1))
     device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu")
+    if device.type == "cuda":
+        torch.cuda.set_device(device)
     if world > 1:
         torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
     args.run.mkdir(parents=True, exist_ok=True)
@@ -185,7 +200,9 @@ def main(argv=None) -> None:
         opt.load_state_dict(ckpt["opt"])
         step, history, best = ckpt["step"], ckpt["history"], ckpt.get("best", float("inf"))
         print(f"resumed at step {step} from {last if last.exists() else args.init}")
-    ddp = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
+    # (find_unused_parameters: the Gauss-Newton mode computes the pose head but does not use it,
+    # and the ablations leave other parts unused; DDP would stop at the second step otherwise)
+    ddp = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=True) if world > 1 else model
     train_zoo, val_zoo = build_zoo(args.zoo, args.seed, args.registry_cache)
     scfg, val_cfg = sample_configs(cfg, args)
     cur = Curriculum(args.curriculum_start, args.curriculum_samples)
@@ -200,8 +217,8 @@ def main(argv=None) -> None:
     bar = tqdm(total=args.steps, initial=step, disable=rank != 0, dynamic_ncols=True)
     it = iter(loader)
     try:
-        while step < args.steps and not stop["now"]:
-            if args.minutes is not None and time.time() - t_start > args.minutes * 60:
+        while step < args.steps:
+            if _should_stop(stop["now"] or (args.minutes is not None and time.time() - t_start > args.minutes * 60), world, device):
                 break
             try:
                 batch = {k: v.to(device, non_blocking=True) for k, v in next(it).items()}
@@ -255,6 +272,8 @@ def main(argv=None) -> None:
             plot_curves(history, args.run / "curves.png")
             print(f"saved {last} at step {step} ({(time.time() - t_start) / 60:.1f} min this session)")
         bar.close()
+        if world > 1:
+            torch.distributed.destroy_process_group()
 
 
 if __name__ == "__main__":
