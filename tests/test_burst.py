@@ -1,0 +1,106 @@
+"""The GPU burst kit (training/burst.py, training/burst_run.sh): the data shard round-trips the
+registry cache, bad caches and unsafe archives fail clearly, the run script trains from the
+bundled checkpoint on the CPU, and the tracked tree leaves room for the kit under the device
+tool's transfer limit."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import subprocess
+import tarfile
+from pathlib import Path
+
+import pytest
+
+torch = pytest.importorskip("torch")
+trimesh = pytest.importorskip("trimesh")
+
+from scflow2_training.burst import KIT_BYTES, SHARD_NAME, TRANSFER_LIMIT_BYTES, main, pack_shard, transfer_bytes, unpack_shard  # noqa: E402
+from scflow2_training.registry import registry_zoo  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _tiny_cache(root: Path) -> Path:
+    """A prepared registry cache of two meshes (the layout of registry.py) plus a download."""
+    cache = root / "cache"
+    (cache / "toy").mkdir(parents=True)
+    (cache / "downloads").mkdir()
+    (cache / "downloads" / "archive.whl").write_bytes(b"x" * 1000)
+    meshes = []
+    for name, mesh in (("toy_box", trimesh.creation.box((0.05, 0.08, 0.1))), ("toy_ball", trimesh.creation.icosphere(2, 0.04))):
+        mesh.export(cache / "toy" / f"{name}.ply")
+        meshes.append({"name": name, "source": "toy", "package": "toy", "version": "1", "path_in_package": f"{name}.obj",
+                       "licence": "CC0", "file": f"toy/{name}.ply", "diameter_m": float(mesh.extents @ mesh.extents) ** 0.5})
+    (cache / "manifest.json").write_text(json.dumps({"manifest_version": 1, "sources": {}, "meshes": meshes}))
+    return cache
+
+
+def test_shard_round_trips_the_registry_cache_without_downloads(tmp_path):
+    cache = _tiny_cache(tmp_path)
+    shard = pack_shard(cache, tmp_path / "burst")
+    assert shard.name == SHARD_NAME
+    with tarfile.open(shard) as tar:
+        assert sorted(tar.getnames()) == ["manifest.json", "toy/toy_ball.ply", "toy/toy_box.ply"]
+    assert unpack_shard(shard, tmp_path / "there") == 2
+    a, b = registry_zoo(cache), registry_zoo(tmp_path / "there")
+    assert [(e.name, e.diameter_m, e.licence) for e in a] == [(e.name, e.diameter_m, e.licence) for e in b]
+    for e, f in zip(a, b):
+        assert Path(e.mesh_path).read_bytes() == Path(f.mesh_path).read_bytes()
+
+
+def test_pack_names_the_prepare_command_when_the_cache_is_incomplete(tmp_path):
+    with pytest.raises(FileNotFoundError, match="meshes prepare --cache"):
+        pack_shard(tmp_path / "none", tmp_path / "burst")
+    cache = _tiny_cache(tmp_path)
+    (cache / "toy" / "toy_box.ply").unlink()
+    with pytest.raises(FileNotFoundError, match="1 mesh files listed .* missing .*toy/toy_box.ply"):
+        pack_shard(cache, tmp_path / "burst")
+
+
+def test_unpack_refuses_paths_outside_the_cache(tmp_path):
+    bad = tmp_path / "bad.tar.gz"
+    with tarfile.open(bad, "w:gz") as tar:
+        info = tarfile.TarInfo("../escaped.txt")
+        info.size = 3
+        tar.addfile(info, io.BytesIO(b"bad"))
+    with pytest.raises(tarfile.FilterError):
+        unpack_shard(bad, tmp_path / "cache")
+    assert not (tmp_path / "escaped.txt").exists()
+
+
+def test_burst_script_trains_from_the_bundled_checkpoint_on_the_cpu(tmp_path):
+    """burst_run.sh without wheels (the packages are installed here): unpack, one training step
+    from the bundled model, the run's files copied to $OUT."""
+    burst, out = tmp_path / "burst", tmp_path / "out"
+    pack_shard(_tiny_cache(tmp_path), burst)
+    out.mkdir()
+    env = {**os.environ, "BURST": str(burst), "RUN": str(tmp_path / "run"), "CACHE": str(tmp_path / "there"),
+           "OUT": str(out), "OMP_NUM_THREADS": "1"}
+    start = torch.load(REPO / "training/checkpoints/default/model.pt", map_location="cpu", weights_only=False)["step"]
+    r = subprocess.run(["sh", "training/burst_run.sh", "5", "--steps", str(start + 1), "--zoo", "12", "--batch", "2",
+                        "--workers", "0", "--threads", "1", "--val-every", "1000000"],
+                       cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "2 registry meshes" in r.stdout and f"resumed at step {start}" in r.stdout
+    assert {"curves.png", "last.pt"} <= {p.name for p in out.iterdir()}  # (metrics.jsonl: a row every 20 steps)
+    assert torch.load(out / "last.pt", map_location="cpu", weights_only=False)["step"] == start + 1
+
+
+def test_burst_script_usage_errors(tmp_path):
+    r = subprocess.run(["sh", "training/burst_run.sh"], cwd=REPO, capture_output=True, text=True)
+    assert r.returncode == 2 and "usage: sh training/burst_run.sh MINUTES" in r.stderr
+    r = subprocess.run(["sh", "training/burst_run.sh", "5"], cwd=REPO, env={**os.environ, "BURST": str(tmp_path)},
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "burst pack" in r.stderr
+
+
+def test_tracked_tree_leaves_room_for_the_burst_kit(capsys):
+    """The device tool sends the tracked tree plus the carried kit, 64 MiB at most."""
+    tree, _ = transfer_bytes(REPO)
+    assert tree + KIT_BYTES <= TRANSFER_LIMIT_BYTES, (
+        f"tracked tree {tree / 2**20:.1f} MiB + burst kit {KIT_BYTES / 2**20:.0f} MiB > 64 MiB: keep large artefacts out of git")
+    main(["size", "--out", str(REPO / "no-such-burst-folder")])
+    assert "of 64 MiB" in capsys.readouterr().out

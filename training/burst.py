@@ -1,0 +1,137 @@
+"""Short GPU bursts: what a bare, offline GPU machine needs to add training steps to the bundled
+model, packed into one folder that travels with the working tree (the workplace's device tool
+sends the tracked files plus at most a few carried paths, 64 MiB in all; nothing can be fetched
+there).
+
+    python -m scflow2_training.burst pack [--cache cache/meshes] [--out burst] [--no-wheels]   (here)
+    python -m scflow2_training.burst size [--out burst]     what would travel, against 64 MiB
+    python -m scflow2_training.burst unpack [--shard burst/meshes.tar.gz] [--cache cache/meshes]
+    sh training/burst_run.sh MINUTES [TRAIN ARGS ...]         (there; `burst` carried)
+
+burst/ (git-ignored, name it in the device call's `carry`):
+  meshes.tar.gz  the data shard: the prepared registry meshes and their manifest (the training
+                 zoo's registry part; the procedural meshes are regenerated from their seeds),
+                 without the downloaded archives
+  wheels/        Python 3.12 manylinux wheels of the packages the device image lacks (WHEELS):
+                 the data engine's ray caster and mesh tools, and pydantic for the runtime
+training/burst_run.sh installs the wheels and this project into /tmp/site, unpacks the shard
+into cache/meshes and runs `python -m scflow2_training.train --minutes MINUTES` from the
+bundled checkpoint, then copies last.pt, metrics.jsonl and curves.png to $OUT. Continue here
+from the returned last.pt with `--init`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tarfile
+from pathlib import Path
+from typing import Sequence
+
+from .registry import MANIFEST_NAME
+
+SHARD_NAME = "meshes.tar.gz"
+TRANSFER_LIMIT_BYTES = 64 * 2**20  # the device tool's working-tree limit (tracked + carried)
+KIT_BYTES = 31 * 2**20  # burst/ as packed on 2026-12-18: shard 12.1 MiB + wheels 18.8 MiB (a test
+# keeps the tracked tree small enough to travel with it)
+# what the device image ('cuda': PyTorch, numpy, scipy, OpenCV, onnx, onnxruntime, tqdm,
+# matplotlib, setuptools, ...) lacks of this project's runtime and training dependencies
+WHEELS = ("trimesh", "embreex", "manifold3d", "pydantic", "pydantic-core", "annotated-types", "typing-inspection")
+DEVICE_PYTHON = "3.12"
+PLATFORMS = ("manylinux_2_28_x86_64", "manylinux_2_27_x86_64", "manylinux_2_17_x86_64", "manylinux2014_x86_64")
+
+
+def pack_shard(cache: Path, out: Path) -> Path:
+    """cache: a prepared registry cache (manifest.json + <source>/<name>.ply) -> out/SHARD_NAME
+    holding the manifest and every mesh file it lists (not the downloads). Raises
+    FileNotFoundError, naming the command to run, when the cache or a listed file is missing."""
+    cache, out = Path(cache), Path(out)
+    manifest = cache / MANIFEST_NAME
+    if not manifest.exists():
+        raise FileNotFoundError(f"no {MANIFEST_NAME} in {cache}; run: python -m scflow2_training.meshes prepare --cache {cache}")
+    files = [m["file"] for m in json.loads(manifest.read_text())["meshes"]]
+    missing = [f for f in files if not (cache / f).exists()]
+    if missing:
+        raise FileNotFoundError(f"{len(missing)} mesh files listed in {manifest} are missing (first: {missing[0]}); "
+                                f"run: python -m scflow2_training.meshes prepare --cache {cache}")
+    out.mkdir(parents=True, exist_ok=True)
+    path, tmp = out / SHARD_NAME, out / (SHARD_NAME + ".tmp")
+    with tarfile.open(tmp, "w:gz") as tar:
+        tar.add(manifest, arcname=MANIFEST_NAME)
+        for f in files:
+            tar.add(cache / f, arcname=f)
+    tmp.replace(path)
+    return path
+
+
+def unpack_shard(shard: Path, cache: Path) -> int:
+    """shard (pack_shard's file) -> its meshes and manifest under cache (created); -> mesh count.
+    Only plain files at relative paths inside cache are extracted (tarfile's 'data' filter)."""
+    cache = Path(cache)
+    cache.mkdir(parents=True, exist_ok=True)
+    with tarfile.open(shard, "r:gz") as tar:
+        tar.extractall(cache, filter="data")
+    return len(json.loads((cache / MANIFEST_NAME).read_text())["meshes"])
+
+
+def download_wheels(out: Path, names: Sequence[str] = WHEELS) -> list[Path]:
+    """The device's wheels (Python DEVICE_PYTHON, x86-64 manylinux, binary only, no dependencies:
+    WHEELS already lists what the image lacks) into out/wheels, with pip (needs an index)."""
+    dest = Path(out) / "wheels"
+    dest.mkdir(parents=True, exist_ok=True)
+    cmd = [sys.executable, "-m", "pip", "download", "-q", "--no-deps", "--only-binary=:all:", "--python-version",
+           DEVICE_PYTHON, "--implementation", "cp", *[a for p in PLATFORMS for a in ("--platform", p)], "-d", str(dest),
+           *names]
+    subprocess.run(cmd, check=True)
+    return sorted(dest.glob("*.whl"))
+
+
+def transfer_bytes(repo: Path, carried: Sequence[Path] = ()) -> tuple[int, int]:
+    """-> (bytes of the files git would send: tracked and untracked-not-ignored, bytes under the
+    carried paths)."""
+    repo = Path(repo)
+    names = subprocess.run(["git", "ls-files", "-z", "--cached", "--others", "--exclude-standard"], cwd=repo,
+                           check=True, capture_output=True).stdout.decode().split("\0")
+    tree = sum((repo / n).stat().st_size for n in names if n and (repo / n).is_file())
+    extra = 0
+    for c in carried:
+        c = Path(c)
+        extra += c.stat().st_size if c.is_file() else sum(p.stat().st_size for p in c.rglob("*") if p.is_file())
+    return tree, extra
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    p = argparse.ArgumentParser(prog="python -m scflow2_training.burst", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="command", required=True)
+    pk = sub.add_parser("pack", help="write the data shard (and the wheels) into --out")
+    pk.add_argument("--cache", type=Path, default=Path("cache/meshes"), help="prepared registry cache")
+    pk.add_argument("--no-wheels", action="store_true", help="skip the wheel download (pip needs an index)")
+    sz = sub.add_parser("size", help="print what would travel to the device, against its 64 MiB limit")
+    up = sub.add_parser("unpack", help="unpack a data shard into a registry cache (on the device)")
+    up.add_argument("--shard", type=Path, default=Path("burst") / SHARD_NAME)
+    up.add_argument("--cache", type=Path, default=Path("cache/meshes"))
+    for s in (pk, sz):
+        s.add_argument("--out", type=Path, default=Path("burst"), help="the burst folder (carried)")
+    args = p.parse_args(argv)
+    if args.command == "unpack":
+        print(f"{unpack_shard(args.shard, args.cache)} registry meshes in {args.cache}")
+        return
+    if args.command == "pack":
+        shard = pack_shard(args.cache, args.out)
+        print(f"data shard {shard}: {shard.stat().st_size / 2**20:.1f} MiB")
+        if not args.no_wheels:
+            wheels = download_wheels(args.out)
+            print(f"{len(wheels)} wheels in {args.out / 'wheels'}: {sum(w.stat().st_size for w in wheels) / 2**20:.1f} MiB")
+    tree, kit = transfer_bytes(Path.cwd(), [args.out] if args.out.exists() else [])
+    total = tree + kit
+    print(f"transfer: working tree {tree / 2**20:.1f} MiB + {args.out} {kit / 2**20:.1f} MiB = {total / 2**20:.1f} MiB "
+          f"of {TRANSFER_LIMIT_BYTES / 2**20:.0f} MiB")
+    if total > TRANSFER_LIMIT_BYTES:
+        sys.exit("too large for the device tool: ignore or remove large tracked files, or carry less")
+
+
+if __name__ == "__main__":
+    main()
