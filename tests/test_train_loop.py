@@ -74,6 +74,23 @@ def test_rho_max_widens_the_training_crops_only(tmp_path, capsys):
     assert ck["step"] == 2 and ck["args"]["rho_max"] == "1.8"
 
 
+def test_a_failing_data_loader_is_restarted_past_the_bad_samples(tmp_path, monkeypatch, capsys):
+    from scflow2_training.dataset import SyntheticPoseDataset
+
+    real, failed = SyntheticPoseDataset.__getitem__, []
+
+    def flaky(self, i):
+        if self.start + i == 2 and not failed:  # the first sample of the second batch, once
+            failed.append(i)
+            raise RuntimeError("worker died")
+        return real(self, i)
+
+    monkeypatch.setattr(SyntheticPoseDataset, "__getitem__", flaky)
+    main(_args(tmp_path / "flaky", 3))
+    assert failed and "data loader failed at step 1" in capsys.readouterr().out  # (tqdm.write: stdout)
+    assert _weights(tmp_path / "flaky" / "last.pt")["step"] == 3
+
+
 def _torchrun(run: Path, steps: int, *extra: str, timeout: float = 240.0):
     """The training command under torchrun: two CPU ranks (gloo), as README's DDP line."""
     import os

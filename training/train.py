@@ -220,15 +220,16 @@ def main(argv=None) -> None:
         while step < args.steps:
             if _should_stop(stop["now"] or (args.minutes is not None and time.time() - t_start > args.minutes * 60), world, device):
                 break
-            try:
-                batch = {k: v.to(device, non_blocking=True) for k, v in next(it).items()}
-            except RuntimeError as exc:  # a data worker died: restart the loader past the bad samples
-                skipped += WORKER_CRASH_SKIP * args.batch
-                tqdm.write(f"data loader failed at step {step} ({exc}); restarting it, skipping {WORKER_CRASH_SKIP} batches")
-                del it, loader
-                loader = make_loader(ds, args, start=step * args.batch + skipped)
-                it = iter(loader)
-                continue
+            batch = None
+            while batch is None:  # (retried here, not by the outer loop: its stop check is a collective)
+                try:
+                    batch = {k: v.to(device, non_blocking=True) for k, v in next(it).items()}
+                except RuntimeError as exc:  # a data worker died: restart the loader past the bad samples
+                    skipped += WORKER_CRASH_SKIP * args.batch
+                    tqdm.write(f"data loader failed at step {step} ({exc}); restarting it, skipping {WORKER_CRASH_SKIP} batches")
+                    del it, loader
+                    loader = make_loader(ds, args, start=step * args.batch + skipped)
+                    it = iter(loader)
             for g in opt.param_groups:
                 g["lr"] = lr_at(step, args)
             out = ddp(batch)
