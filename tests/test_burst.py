@@ -8,6 +8,7 @@ from __future__ import annotations
 import io
 import json
 import os
+import shutil
 import subprocess
 import tarfile
 from pathlib import Path
@@ -71,14 +72,18 @@ def test_unpack_refuses_paths_outside_the_cache(tmp_path):
     assert not (tmp_path / "escaped.txt").exists()
 
 
+def _env(tmp_path: Path, burst: Path, out: Path) -> dict:
+    return {**os.environ, "BURST": str(burst), "RUN": str(tmp_path / "run"), "CACHE": str(tmp_path / "there"),
+            "OUT": str(out), "SITE": str(tmp_path / "site"), "OMP_NUM_THREADS": "1"}
+
+
 def test_burst_script_trains_from_the_bundled_checkpoint_on_the_cpu(tmp_path):
     """burst_run.sh without wheels (the packages are installed here): unpack, one training step
     from the bundled model, the run's files copied to $OUT."""
     burst, out = tmp_path / "burst", tmp_path / "out"
     pack_shard(_tiny_cache(tmp_path), burst)
     out.mkdir()
-    env = {**os.environ, "BURST": str(burst), "RUN": str(tmp_path / "run"), "CACHE": str(tmp_path / "there"),
-           "OUT": str(out), "OMP_NUM_THREADS": "1"}
+    env = _env(tmp_path, burst, out)
     start = torch.load(REPO / "training/checkpoints/default/model.pt", map_location="cpu", weights_only=False)["step"]
     r = subprocess.run(["sh", "training/burst_run.sh", "5", "--steps", str(start + 1), "--zoo", "12", "--batch", "2",
                         "--workers", "0", "--threads", "1", "--val-every", "1000000"],
@@ -87,6 +92,24 @@ def test_burst_script_trains_from_the_bundled_checkpoint_on_the_cpu(tmp_path):
     assert "2 registry meshes" in r.stdout and f"resumed at step {start}" in r.stdout
     assert {"curves.png", "last.pt"} <= {p.name for p in out.iterdir()}  # (metrics.jsonl: a row every 20 steps)
     assert torch.load(out / "last.pt", map_location="cpu", weights_only=False)["step"] == start + 1
+
+
+def test_burst_script_fails_loudly_and_still_returns_the_checkpoint(tmp_path):
+    """No --steps: the default schedule (30000) ends before the checkpoint's step, so training
+    refuses (it would train nothing and exit 0 otherwise); the script passes the exit status on
+    and still copies the run's last.pt (here a previous burst's) to $OUT."""
+    burst, out = tmp_path / "burst", tmp_path / "out"
+    pack_shard(_tiny_cache(tmp_path), burst)
+    out.mkdir()
+    (tmp_path / "run").mkdir()
+    shutil.copy(REPO / "training/checkpoints/default/model.pt", tmp_path / "run" / "last.pt")
+    r = subprocess.run(["sh", "training/burst_run.sh", "5", "--threads", "1"], cwd=REPO, env=_env(tmp_path, burst, out),
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 1, r.stderr[-3000:]
+    assert "at or past --steps 30000" in r.stderr and "give a larger --steps" in r.stderr
+    assert "training exit status 1" in r.stdout
+    assert [p.name for p in out.iterdir()] == ["last.pt"]
+    assert (tmp_path / "site" / "scflow2_training" / "train.py").exists()  # the project itself was installed there
 
 
 def test_burst_script_usage_errors(tmp_path):

@@ -36,6 +36,8 @@ def test_resume_is_exact_and_iterations_can_change(tmp_path):
 
     a, b = _weights(straight / "last.pt"), _weights(split / "last.pt")
     assert a["step"] == b["step"] == 4
+    with pytest.raises(SystemExit, match="at step 4, at or past --steps 4 .*nothing to train; give a larger --steps"):
+        main(_args(straight, 4))  # a finished schedule (a burst given no --steps would otherwise train nothing)
     for k, v in a["model"].items():
         assert torch.equal(v, b["model"][k]), f"{k} differs after resume"
     assert a["opt"]["state"].keys() == b["opt"]["state"].keys()
@@ -89,6 +91,32 @@ def test_a_failing_data_loader_is_restarted_past_the_bad_samples(tmp_path, monke
     main(_args(tmp_path / "flaky", 3))
     assert failed and "data loader failed at step 1" in capsys.readouterr().out  # (tqdm.write: stdout)
     assert _weights(tmp_path / "flaky" / "last.pt")["step"] == 3
+
+
+def test_a_data_loader_that_keeps_failing_stops_the_run_with_its_checkpoint(tmp_path, monkeypatch):
+    """A loader that fails on every restart (a broken setup, or workers killed with the trainer)
+    ends the run after LOADER_RESTARTS restarts instead of restarting for ever; last.pt is kept."""
+    from scflow2_training.dataset import SyntheticPoseDataset
+    from scflow2_training.train import LOADER_RESTARTS
+
+    real, calls = SyntheticPoseDataset.__getitem__, []
+
+    def broken(self, i):
+        if self.start + i >= 2:  # every sample from the second batch on
+            calls.append(i)
+            raise RuntimeError("worker died")
+        return real(self, i)
+
+    monkeypatch.setattr(SyntheticPoseDataset, "__getitem__", broken)
+    with pytest.raises(RuntimeError, match=f"data loader failed at step 1 \\({LOADER_RESTARTS + 1} times in a row\\)"):
+        main(_args(tmp_path / "broken", 3))
+    assert len(calls) == LOADER_RESTARTS + 1
+    assert _weights(tmp_path / "broken" / "last.pt")["step"] == 1
+
+
+def test_a_deadline_in_the_past_stops_before_the_first_step(tmp_path):
+    main(_args(tmp_path / "late", 3, "--deadline", "1"))
+    assert _weights(tmp_path / "late" / "last.pt")["step"] == 0
 
 
 def _torchrun(run: Path, steps: int, *extra: str, timeout: float = 240.0):

@@ -23,6 +23,7 @@ from the returned last.pt with `--init`.
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import json
 import subprocess
 import sys
@@ -37,8 +38,11 @@ TRANSFER_LIMIT_BYTES = 64 * 2**20  # the device tool's working-tree limit (track
 KIT_BYTES = 31 * 2**20  # burst/ as packed on 2026-12-18: shard 12.1 MiB + wheels 18.8 MiB (a test
 # keeps the tracked tree small enough to travel with it)
 # what the device image ('cuda': PyTorch, numpy, scipy, OpenCV, onnx, onnxruntime, tqdm,
-# matplotlib, setuptools, ...) lacks of this project's runtime and training dependencies
-WHEELS = ("trimesh", "embreex", "manifold3d", "pydantic", "pydantic-core", "annotated-types", "typing-inspection")
+# matplotlib, setuptools, ...) lacks of this project's runtime and training dependencies, and
+# typing-extensions (the image's may be older than pydantic needs); each pinned to the version
+# installed here, where the tests ran (pydantic needs exactly its own pydantic-core)
+WHEELS = ("trimesh", "embreex", "manifold3d", "pydantic", "pydantic-core", "annotated-types", "typing-inspection",
+          "typing-extensions")
 DEVICE_PYTHON = "3.12"
 PLATFORMS = ("manylinux_2_28_x86_64", "manylinux_2_27_x86_64", "manylinux_2_17_x86_64", "manylinux2014_x86_64")
 
@@ -76,14 +80,26 @@ def unpack_shard(shard: Path, cache: Path) -> int:
     return len(json.loads((cache / MANIFEST_NAME).read_text())["meshes"])
 
 
+def pinned(names: Sequence[str]) -> list[str]:
+    """names -> "name==version" of the version installed here (the bare name where none is)."""
+    out = []
+    for n in names:
+        try:
+            out.append(f"{n}=={importlib.metadata.version(n)}")
+        except importlib.metadata.PackageNotFoundError:
+            out.append(n)
+    return out
+
+
 def download_wheels(out: Path, names: Sequence[str] = WHEELS) -> list[Path]:
     """The device's wheels (Python DEVICE_PYTHON, x86-64 manylinux, binary only, no dependencies:
-    WHEELS already lists what the image lacks) into out/wheels, with pip (needs an index)."""
+    WHEELS already lists what the image lacks; the versions installed here, `pinned`) into
+    out/wheels, with pip (needs an index)."""
     dest = Path(out) / "wheels"
     dest.mkdir(parents=True, exist_ok=True)
     cmd = [sys.executable, "-m", "pip", "download", "-q", "--no-deps", "--only-binary=:all:", "--python-version",
            DEVICE_PYTHON, "--implementation", "cp", *[a for p in PLATFORMS for a in ("--platform", p)], "-d", str(dest),
-           *names]
+           *pinned(names)]
     subprocess.run(cmd, check=True)
     return sorted(dest.glob("*.whl"))
 

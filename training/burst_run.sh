@@ -1,15 +1,22 @@
 #!/bin/sh
 # A short training burst on a borrowed, offline GPU machine (training/burst.py says how the
 # burst folder is made; name `burst` in the device call's carry). From the repository root:
-#     sh training/burst_run.sh MINUTES [TRAIN ARGS ...]
-# e.g. sh training/burst_run.sh 8 --steps 60000 --lr 8e-4 --batch 8
-# Installs burst/wheels and this project into /tmp/site, unpacks burst/meshes.tar.gz into
-# cache/meshes (CACHE), trains MINUTES from the bundled checkpoint (or from runs/burst/last.pt when a
-# previous burst on the same machine left one; RUN), and copies the run's last.pt, metrics.jsonl and
-# curves.png to $OUT (or to runs/burst only, when OUT is unset).
+#     sh training/burst_run.sh MINUTES --steps N [TRAIN ARGS ...]
+# e.g. sh training/burst_run.sh 9 --steps 45000 --lr 6e-4
+# MINUTES is the whole script's wall-clock budget (install, unpack, building the mesh zoo,
+# training, the last save and the copy): training stops RESERVE_S (default 45) seconds before it
+# (train.py --deadline), and a `timeout` net ends a hung run 60 s after that; keep MINUTES a
+# minute under the device call's timeout_s. --steps is the schedule's total and must exceed the
+# checkpoint's step (the bundled model is at 37500; train.py refuses otherwise).
+# Installs burst/wheels (if packed) and this project into /tmp/site (SITE), unpacks
+# burst/meshes.tar.gz into cache/meshes (CACHE), trains from the bundled checkpoint (or from
+# runs/burst/last.pt when a previous burst on the same machine left one; RUN), and copies the
+# run's last.pt, metrics.jsonl and curves.png to $OUT (when set) whatever training's exit status,
+# which is the script's.
 set -eu
+T0=$(date +%s)
 if [ $# -lt 1 ]; then
-    echo "usage: sh training/burst_run.sh MINUTES [TRAIN ARGS ...]" >&2
+    echo "usage: sh training/burst_run.sh MINUTES --steps N [TRAIN ARGS ...]" >&2
     exit 2
 fi
 MINUTES=$1
@@ -17,20 +24,31 @@ shift
 BURST=${BURST:-burst}
 RUN=${RUN:-runs/burst}
 CACHE=${CACHE:-cache/meshes}
+SITE=${SITE:-/tmp/site}
+RESERVE_S=${RESERVE_S:-45}
 [ -f "$BURST/meshes.tar.gz" ] || { echo "no $BURST/meshes.tar.gz: run 'python -m scflow2_training.burst pack' here first and carry $BURST" >&2; exit 2; }
+install() { python3 -m pip install -q --upgrade --no-index --no-deps --no-compile --no-cache-dir --no-build-isolation --target "$SITE" "$@"; }
 if ls "$BURST"/wheels/*.whl >/dev/null 2>&1; then
-    python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --no-build-isolation \
-        --target /tmp/site "$BURST"/wheels/*.whl .
-    export PYTHONPATH=/tmp/site${PYTHONPATH:+:$PYTHONPATH}
+    install "$BURST"/wheels/*.whl .
+else
+    install .
 fi
+export PYTHONPATH="$SITE${PYTHONPATH:+:$PYTHONPATH}"
 python3 -m scflow2_training.burst unpack --shard "$BURST/meshes.tar.gz" --cache "$CACHE"
 WORKERS=$(( $(nproc) > 3 ? $(nproc) - 2 : 1 ))
+DEADLINE=$(( T0 + MINUTES * 60 - RESERVE_S ))
+NET=$(( DEADLINE - $(date +%s) + 60 ))
+[ "$NET" -gt 60 ] || { echo "no time left to train within $MINUTES minutes" >&2; exit 3; }
 export PYTHONUNBUFFERED=1
-python3 -m scflow2_training.train --run "$RUN" --init training/checkpoints/default/model.pt \
-    --minutes "$MINUTES" --workers "$WORKERS" --registry-cache "$CACHE" "$@"
+rc=0
+# (--foreground: the signal goes to the trainer only, which saves; its data workers end with it)
+timeout --foreground -k 20 "$NET" python3 -m scflow2_training.train --run "$RUN" \
+    --init training/checkpoints/default/model.pt --deadline "$DEADLINE" --workers "$WORKERS" --threads 2 \
+    --registry-cache "$CACHE" "$@" || rc=$?
 if [ -n "${OUT:-}" ]; then
     for f in last.pt metrics.jsonl curves.png; do  # (metrics.jsonl has a row every 20 steps)
         if [ -f "$RUN/$f" ]; then cp "$RUN/$f" "$OUT/"; fi
     done
 fi
-echo "burst done: $RUN/last.pt"
+echo "burst done after $(( $(date +%s) - T0 )) s: training exit status $rc, $RUN/last.pt"
+exit "$rc"

@@ -8,12 +8,15 @@ hold the model, optimiser, schedule step and the data position, so a resumed run
 the same sample stream. Metrics go to `metrics.jsonl`, curves to `curves.png`. CUDA is used
 when present; under torchrun each rank draws its own sample stream (DDP).
 `--minutes N` is the time-boxed mode for short GPU bursts: train N minutes from the latest
-checkpoint in --run (or --init), then write the checkpoint and stop.
+checkpoint in --run (or --init), then write the checkpoint and stop (`--deadline T`: stop at
+the wall-clock time T instead, as training/burst_run.sh does). A run already at --steps
+stops with an error (nothing to train).
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
 import math
 import os
@@ -47,6 +50,8 @@ def build_zoo(n_procedural: int, seed: int, registry_cache: Path | None):
 
 
 WORKER_CRASH_SKIP = 16  # batches skipped when a worker dies (the prefetch window holds the bad sample)
+LOADER_RESTARTS = 3  # consecutive data-loader failures before the run stops (a broken setup, not a bad sample)
+DDP_TIMEOUT_MIN = 30  # collectives wait this long (the other ranks wait while rank 0 validates and saves)
 
 
 def _worker_init(_worker_id: int) -> None:
@@ -63,7 +68,7 @@ def make_loader(ds: SyntheticPoseDataset, args, start: int) -> DataLoader:
     ds.start = start
     kw = {"multiprocessing_context": "forkserver", "persistent_workers": True, "prefetch_factor": 4,
           "worker_init_fn": _worker_init} if args.workers else {}
-    return DataLoader(ds, batch_size=args.batch, num_workers=args.workers, **kw)
+    return DataLoader(ds, batch_size=args.batch, num_workers=args.workers, pin_memory=torch.cuda.is_available(), **kw)
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -73,7 +78,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                         "rejects --run as an ambiguous abbreviation of its --run-path)")
     p.add_argument("--init", type=Path, help="start from this checkpoint when --run has none")
     p.add_argument("--steps", type=int, default=30_000, help="total steps of the schedule")
-    p.add_argument("--minutes", type=float, default=None, help="stop after this many minutes")
+    p.add_argument("--minutes", type=float, default=None, help="stop after this many minutes of training")
+    p.add_argument("--deadline", type=float, default=None,
+                   help="stop at this wall-clock time (seconds since the epoch; burst_run.sh's budget)")
     p.add_argument("--batch", type=int, default=8)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--lr", type=float, default=3e-4)
@@ -184,7 +191,8 @@ def main(argv=None) -> None:
     if device.type == "cuda":
         torch.cuda.set_device(device)
     if world > 1:
-        torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
+        torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo",
+                                             timeout=datetime.timedelta(minutes=DDP_TIMEOUT_MIN))
     args.run.mkdir(parents=True, exist_ok=True)
     last = args.run / "last.pt"
     ckpt = torch.load(last if last.exists() else args.init, map_location="cpu", weights_only=False) \
@@ -200,6 +208,9 @@ def main(argv=None) -> None:
         opt.load_state_dict(ckpt["opt"])
         step, history, best = ckpt["step"], ckpt["history"], ckpt.get("best", float("inf"))
         print(f"resumed at step {step} from {last if last.exists() else args.init}")
+    if step >= args.steps:
+        raise SystemExit(f"train: {last if last.exists() else args.init} is at step {step}, at or past --steps "
+                         f"{args.steps} (the schedule's total): nothing to train; give a larger --steps")
     # (find_unused_parameters: the Gauss-Newton mode computes the pose head but does not use it,
     # and the ablations leave other parts unused; DDP would stop at the second step otherwise)
     ddp = torch.nn.parallel.DistributedDataParallel(model, find_unused_parameters=True) if world > 1 else model
@@ -218,18 +229,25 @@ def main(argv=None) -> None:
     it = iter(loader)
     try:
         while step < args.steps:
-            if _should_stop(stop["now"] or (args.minutes is not None and time.time() - t_start > args.minutes * 60), world, device):
+            now = time.time()
+            late = (args.minutes is not None and now - t_start > args.minutes * 60) or (args.deadline is not None and now > args.deadline)
+            if _should_stop(stop["now"] or late, world, device):
                 break
-            batch = None
+            batch, failures = None, 0
             while batch is None:  # (retried here, not by the outer loop: its stop check is a collective)
                 try:
-                    batch = {k: v.to(device, non_blocking=True) for k, v in next(it).items()}
+                    batch = next(it)
                 except RuntimeError as exc:  # a data worker died: restart the loader past the bad samples
+                    failures += 1
+                    if stop["now"] or failures > LOADER_RESTARTS:  # (SIGTERM kills the workers too; or broken)
+                        raise RuntimeError(f"data loader failed at step {step} ({failures} times in a row"
+                                           f"{', after SIGTERM' if stop['now'] else ''}); last.pt keeps step {step}") from exc
                     skipped += WORKER_CRASH_SKIP * args.batch
                     tqdm.write(f"data loader failed at step {step} ({exc}); restarting it, skipping {WORKER_CRASH_SKIP} batches")
                     del it, loader
                     loader = make_loader(ds, args, start=step * args.batch + skipped)
                     it = iter(loader)
+            batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
             for g in opt.param_groups:
                 g["lr"] = lr_at(step, args)
             out = ddp(batch)
@@ -238,8 +256,8 @@ def main(argv=None) -> None:
             loss.backward()
             loss = loss.detach()
             gnorm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0))
-            if not (math.isfinite(float(loss)) and math.isfinite(gnorm)):  # same decision on every DDP rank
-                tqdm.write(f"non-finite loss or gradient at step {step}; skipping the update")
+            if not math.isfinite(gnorm):  # (the norm of the all-reduced gradients: the same decision on every rank)
+                tqdm.write(f"non-finite gradient at step {step} (loss {float(loss):.4g}); skipping the update")
                 opt.zero_grad(set_to_none=True)
                 continue
             opt.step()
