@@ -14,7 +14,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from scflow2_training.train import main  # noqa: E402
+from scflow2_training.train import WORKER_CRASH_SKIP, main  # noqa: E402
 
 
 def _args(run: Path, steps: int, *extra: str) -> list[str]:
@@ -90,7 +90,8 @@ def test_a_failing_data_loader_is_restarted_past_the_bad_samples(tmp_path, monke
     monkeypatch.setattr(SyntheticPoseDataset, "__getitem__", flaky)
     main(_args(tmp_path / "flaky", 3))
     assert failed and "data loader failed at step 1" in capsys.readouterr().out  # (tqdm.write: stdout)
-    assert _weights(tmp_path / "flaky" / "last.pt")["step"] == 3
+    ck = _weights(tmp_path / "flaky" / "last.pt")
+    assert ck["step"] == 3 and ck["skipped"] == WORKER_CRASH_SKIP * 2  # (batch 2) a resume goes on past them too
 
 
 def test_a_data_loader_that_keeps_failing_stops_the_run_with_its_checkpoint(tmp_path, monkeypatch):

@@ -140,9 +140,11 @@ def lr_at(step: int, args) -> float:
     return args.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * q)))
 
 
-def save(path: Path, model, opt, step: int, cfg: ModelConfig, args, history: list, best: float) -> None:
+def save(path: Path, model, opt, step: int, cfg: ModelConfig, args, history: list, best: float, skipped: int) -> None:
+    """skipped: samples passed over after data-loader failures (the stream resumes at
+    step * batch + skipped)."""
     tmp = path.with_suffix(".tmp")
-    torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "step": step, "config": cfg.to_dict(),
+    torch.save({"model": model.state_dict(), "opt": opt.state_dict(), "step": step, "skipped": skipped, "config": cfg.to_dict(),
                 "args": {k: str(v) for k, v in vars(args).items()}, "history": history, "best": best}, tmp)
     os.replace(tmp, path)
 
@@ -202,11 +204,11 @@ def main(argv=None) -> None:
     torch.manual_seed(args.seed)
     model = SCFlow2Lite(cfg).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=1e-4)
-    step, history, best = 0, [], float("inf")
+    step, history, best, skipped = 0, [], float("inf"), 0
     if ckpt:
         model.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["opt"])
-        step, history, best = ckpt["step"], ckpt["history"], ckpt.get("best", float("inf"))
+        step, history, best, skipped = ckpt["step"], ckpt["history"], ckpt.get("best", float("inf")), ckpt.get("skipped", 0)
         print(f"resumed at step {step} from {last if last.exists() else args.init}")
     if step >= args.steps:
         raise SystemExit(f"train: {last if last.exists() else args.init} is at step {step}, at or past --steps "
@@ -217,10 +219,9 @@ def main(argv=None) -> None:
     train_zoo, val_zoo = build_zoo(args.zoo, args.seed, args.registry_cache)
     scfg, val_cfg = sample_configs(cfg, args)
     cur = Curriculum(args.curriculum_start, args.curriculum_samples)
-    ds = SyntheticPoseDataset(train_zoo, scfg, seed=args.seed * 1000 + rank, curriculum=cur, start=step * args.batch,
-                              size_bias=args.size_bias)
-    skipped = 0
-    loader = make_loader(ds, args, start=step * args.batch)
+    ds = SyntheticPoseDataset(train_zoo, scfg, seed=args.seed * 1000 + rank, curriculum=cur,
+                              start=step * args.batch + skipped, size_bias=args.size_bias)
+    loader = make_loader(ds, args, start=step * args.batch + skipped)
     print(f"meshes: {len(train_zoo)} train / {len(val_zoo)} val; params {sum(p.numel() for p in model.parameters()):,}; device {device}")
     stop = {"now": False}
     signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
@@ -280,14 +281,14 @@ def main(argv=None) -> None:
                            args.run / f"weights_{step:06d}.pt")  # every validated state stays selectable
                 if v["add_mm"] < best:
                     best = v["add_mm"]
-                    save(args.run / "best.pt", model, opt, step, cfg, args, history, best)
+                    save(args.run / "best.pt", model, opt, step, cfg, args, history, best, skipped)
                 plot_curves(history, args.run / "curves.png")
             if rank == 0 and time.time() - t_ckpt > args.ckpt_minutes * 60:
-                save(last, model, opt, step, cfg, args, history, best)
+                save(last, model, opt, step, cfg, args, history, best, skipped)
                 t_ckpt = time.time()
     finally:
         if rank == 0:
-            save(last, model, opt, step, cfg, args, history, best)
+            save(last, model, opt, step, cfg, args, history, best, skipped)
             plot_curves(history, args.run / "curves.png")
             print(f"saved {last} at step {step} ({(time.time() - t_start) / 60:.1f} min this session)")
         bar.close()
