@@ -4,7 +4,9 @@ bench/symmetry.py; ADD(-S) is ADD-S for those), from paper-jitter reports (paper
 differs from its ADD (the reports do not store the flag; the counts match their
 "N of M instances are symmetric" line). A second table pools all instances per method, with a
 95 % bootstrap interval (10,000 resamples of the instances, seed 0; EVALUATION.md asks for one
-when methods are close).
+when methods are close). A third splits them by novelty: meshes of the procedural family held out of
+training whole (train.VAL_FAMILIES: never seen in any form) against unseen meshes of the families
+(and registry sources) that training did see.
 
     python benchmarks/recall_by_symmetry.py benchmarks/paper_jitter_heldout/seed1 benchmarks/paper_jitter_heldout/seed2
 """
@@ -13,6 +15,10 @@ import sys
 from pathlib import Path
 
 import numpy as np
+
+from scflow2_training.train import VAL_FAMILIES
+
+HELD_OUT_PREFIXES = tuple(f"proc_{f.value}_" for f in VAL_FAMILIES)  # procedural mesh names: proc_<family>_<n>
 
 N_BOOT = 10_000
 
@@ -27,6 +33,7 @@ def bootstrap_interval(hits: np.ndarray, n_boot: int = N_BOOT, seed: int = 0) ->
 def main(dirs: list[str]) -> None:
     tally: dict[tuple[str, str], list[int]] = {}
     pooled: dict[str, list[tuple[bool, bool]]] = {}
+    novelty: dict[tuple[str, str], list[int]] = {}
     for d in dirs:
         inst = json.loads((Path(d) / "paper_jitter.json").read_text())["instances"]
         sym = {r["instance"] for r in inst if r["method"] == "initial" and abs(r["add_s_m"] - r["add_m"]) > 1e-12}
@@ -36,8 +43,16 @@ def main(dirs: list[str]) -> None:
             t[1] += r["add_m"] < 0.1 * r["diameter"]
             t[2] += r["add_s_m"] < 0.1 * r["diameter"]
             pooled.setdefault(r["method"], []).append((r["add_m"] < 0.1 * r["diameter"], r["add_s_m"] < 0.1 * r["diameter"]))
+            kind = "family held out of training" if r["mesh"].startswith(HELD_OUT_PREFIXES) else "unseen mesh of a seen family"
+            t = novelty.setdefault((r["method"], kind), [0, 0, 0])
+            t[0] += 1
+            t[1] += r["add_m"] < 0.1 * r["diameter"]
+            t[2] += r["add_s_m"] < 0.1 * r["diameter"]
     print("| method | meshes | n | ADD < 0.1 d | ADD(-S) < 0.1 d |\n|---|---|---|---|---|")
     for (m, k), (n, a, b) in sorted(tally.items()):
+        print(f"| {m} | {k} | {n} | {a} ({100 * a / n:.1f} %) | {b} ({100 * b / n:.1f} %) |")
+    print("\n| method | meshes | n | ADD < 0.1 d | ADD(-S) < 0.1 d |\n|---|---|---|---|---|")
+    for (m, k), (n, a, b) in sorted(novelty.items()):
         print(f"| {m} | {k} | {n} | {a} ({100 * a / n:.1f} %) | {b} ({100 * b / n:.1f} %) |")
     print("\n| method | n | ADD < 0.1 d [95 % bootstrap] | ADD(-S) < 0.1 d [95 % bootstrap] |\n|---|---|---|---|")
     for m, rows in sorted(pooled.items()):
