@@ -192,6 +192,7 @@ def main(argv=None) -> None:
     device = torch.device(f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu")
     if device.type == "cuda":
         torch.cuda.set_device(device)
+        torch.backends.cudnn.benchmark = True  # (fixed crop size: the fastest convolution algorithms, found once)
     if world > 1:
         torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo",
                                              timeout=datetime.timedelta(minutes=DDP_TIMEOUT_MIN))
