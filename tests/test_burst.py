@@ -18,7 +18,7 @@ import pytest
 torch = pytest.importorskip("torch")
 trimesh = pytest.importorskip("trimesh")
 
-from scflow2_training.burst import KIT_BYTES, SHARD_NAME, TRANSFER_LIMIT_BYTES, main, pack_shard, transfer_bytes, unpack_shard  # noqa: E402
+from scflow2_training.burst import KIT_BYTES, SHARD_NAME, TRANSFER_LIMIT_BYTES, main, pack_shard, pinned, transfer_bytes, unpack_shard  # noqa: E402
 from scflow2_training.registry import registry_zoo  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -110,6 +110,14 @@ def test_burst_script_fails_loudly_and_still_returns_the_checkpoint(tmp_path):
     assert "training exit status 1" in r.stdout
     assert [p.name for p in out.iterdir()] == ["last.pt"]
     assert (tmp_path / "site" / "scflow2_training" / "train.py").exists()  # the project itself was installed there
+
+
+def test_wheels_are_pinned_to_the_versions_tested_here():
+    import importlib.metadata
+
+    assert pinned(["pydantic", "pydantic-core", "no-such-package-here"]) == [
+        f"pydantic=={importlib.metadata.version('pydantic')}", f"pydantic-core=={importlib.metadata.version('pydantic-core')}",
+        "no-such-package-here"]
 
 
 def test_burst_script_usage_errors(tmp_path):

@@ -94,9 +94,12 @@ def pinned(names: Sequence[str]) -> list[str]:
 def download_wheels(out: Path, names: Sequence[str] = WHEELS) -> list[Path]:
     """The device's wheels (Python DEVICE_PYTHON, x86-64 manylinux, binary only, no dependencies:
     WHEELS already lists what the image lacks; the versions installed here, `pinned`) into
-    out/wheels, with pip (needs an index)."""
+    out/wheels (emptied first: two versions of one package would clash there), with pip (needs an
+    index)."""
     dest = Path(out) / "wheels"
     dest.mkdir(parents=True, exist_ok=True)
+    for old in dest.glob("*.whl"):
+        old.unlink()
     cmd = [sys.executable, "-m", "pip", "download", "-q", "--no-deps", "--only-binary=:all:", "--python-version",
            DEVICE_PYTHON, "--implementation", "cp", *[a for p in PLATFORMS for a in ("--platform", p)], "-d", str(dest),
            *pinned(names)]
