@@ -30,30 +30,32 @@ def bootstrap_interval(hits: np.ndarray, n_boot: int = N_BOOT, seed: int = 0) ->
     return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
 
 
-def main(dirs: list[str]) -> None:
+def _split_table(rows: list[tuple[str, str, bool, bool]]) -> None:
+    """rows: (method, kind, ADD hit, ADD(-S) hit) -> a markdown table of recall per (method, kind)."""
     tally: dict[tuple[str, str], list[int]] = {}
+    for m, k, a, b in rows:
+        t = tally.setdefault((m, k), [0, 0, 0])
+        t[0], t[1], t[2] = t[0] + 1, t[1] + a, t[2] + b
+    print("| method | meshes | n | ADD < 0.1 d | ADD(-S) < 0.1 d |\n|---|---|---|---|---|")
+    for (m, k), (n, a, b) in sorted(tally.items()):
+        print(f"| {m} | {k} | {n} | {a} ({100 * a / n:.1f} %) | {b} ({100 * b / n:.1f} %) |")
+
+
+def main(dirs: list[str]) -> None:
+    by_symmetry, by_novelty = [], []
     pooled: dict[str, list[tuple[bool, bool]]] = {}
-    novelty: dict[tuple[str, str], list[int]] = {}
     for d in dirs:
         inst = json.loads((Path(d) / "paper_jitter.json").read_text())["instances"]
         sym = {r["instance"] for r in inst if r["method"] == "initial" and abs(r["add_s_m"] - r["add_m"]) > 1e-12}
         for r in inst:
-            t = tally.setdefault((r["method"], "symmetric" if r["instance"] in sym else "not symmetric"), [0, 0, 0])
-            t[0] += 1
-            t[1] += r["add_m"] < 0.1 * r["diameter"]
-            t[2] += r["add_s_m"] < 0.1 * r["diameter"]
-            pooled.setdefault(r["method"], []).append((r["add_m"] < 0.1 * r["diameter"], r["add_s_m"] < 0.1 * r["diameter"]))
-            kind = "family held out of training" if r["mesh"].startswith(HELD_OUT_PREFIXES) else "unseen mesh of a seen family"
-            t = novelty.setdefault((r["method"], kind), [0, 0, 0])
-            t[0] += 1
-            t[1] += r["add_m"] < 0.1 * r["diameter"]
-            t[2] += r["add_s_m"] < 0.1 * r["diameter"]
-    print("| method | meshes | n | ADD < 0.1 d | ADD(-S) < 0.1 d |\n|---|---|---|---|---|")
-    for (m, k), (n, a, b) in sorted(tally.items()):
-        print(f"| {m} | {k} | {n} | {a} ({100 * a / n:.1f} %) | {b} ({100 * b / n:.1f} %) |")
-    print("\n| method | meshes | n | ADD < 0.1 d | ADD(-S) < 0.1 d |\n|---|---|---|---|---|")
-    for (m, k), (n, a, b) in sorted(novelty.items()):
-        print(f"| {m} | {k} | {n} | {a} ({100 * a / n:.1f} %) | {b} ({100 * b / n:.1f} %) |")
+            hits = (r["add_m"] < 0.1 * r["diameter"], r["add_s_m"] < 0.1 * r["diameter"])
+            by_symmetry.append((r["method"], "symmetric" if r["instance"] in sym else "not symmetric", *hits))
+            novel = "family held out of training" if r["mesh"].startswith(HELD_OUT_PREFIXES) else "unseen mesh of a seen family"
+            by_novelty.append((r["method"], novel, *hits))
+            pooled.setdefault(r["method"], []).append(hits)
+    _split_table(by_symmetry)
+    print()
+    _split_table(by_novelty)
     print("\n| method | n | ADD < 0.1 d [95 % bootstrap] | ADD(-S) < 0.1 d [95 % bootstrap] |\n|---|---|---|---|")
     for m, rows in sorted(pooled.items()):
         cells = []

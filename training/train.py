@@ -198,8 +198,8 @@ def main(argv=None) -> None:
                                              timeout=datetime.timedelta(minutes=DDP_TIMEOUT_MIN))
     args.run.mkdir(parents=True, exist_ok=True)
     last = args.run / "last.pt"
-    ckpt = torch.load(last if last.exists() else args.init, map_location="cpu", weights_only=False) \
-        if (last.exists() or args.init) else None
+    source = last if last.exists() else args.init  # (None: a new run)
+    ckpt = torch.load(source, map_location="cpu", weights_only=False) if source else None
     # iterations are not parameters: a trained model can go on with another count (--iters)
     cfg = replace(ModelConfig.from_dict(ckpt["config"]), **_iteration_counts(args)) if ckpt else model_config(args)
     torch.manual_seed(args.seed)
@@ -210,9 +210,9 @@ def main(argv=None) -> None:
         model.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["opt"])
         step, history, best, skipped = ckpt["step"], ckpt["history"], ckpt.get("best", float("inf")), ckpt.get("skipped", 0)
-        print(f"resumed at step {step} from {last if last.exists() else args.init}")
+        print(f"resumed at step {step} from {source}")
     if step >= args.steps:
-        raise SystemExit(f"train: {last if last.exists() else args.init} is at step {step}, at or past --steps "
+        raise SystemExit(f"train: {source} is at step {step}, at or past --steps "
                          f"{args.steps} (the schedule's total): nothing to train; give a larger --steps")
     # (find_unused_parameters: the Gauss-Newton mode computes the pose head but does not use it,
     # and the ablations leave other parts unused; DDP would stop at the second step otherwise)
@@ -220,20 +220,19 @@ def main(argv=None) -> None:
     train_zoo, val_zoo = build_zoo(args.zoo, args.seed, args.registry_cache)
     scfg, val_cfg = sample_configs(cfg, args)
     cur = Curriculum(args.curriculum_start, args.curriculum_samples)
-    ds = SyntheticPoseDataset(train_zoo, scfg, seed=args.seed * 1000 + rank, curriculum=cur,
-                              start=step * args.batch + skipped, size_bias=args.size_bias)
-    loader = make_loader(ds, args, start=step * args.batch + skipped)
+    ds = SyntheticPoseDataset(train_zoo, scfg, seed=args.seed * 1000 + rank, curriculum=cur, size_bias=args.size_bias)
+    loader = make_loader(ds, args, start=step * args.batch + skipped)  # (sets ds.start)
     print(f"meshes: {len(train_zoo)} train / {len(val_zoo)} val; params {sum(p.numel() for p in model.parameters()):,}; device {device}")
     stop = {"now": False}
     signal.signal(signal.SIGTERM, lambda *_: stop.update(now=True))
     t_start = t_ckpt = time.time()
+    deadline = min(t_start + (args.minutes * 60 if args.minutes is not None else math.inf),
+                   args.deadline if args.deadline is not None else math.inf)  # (--minutes, --deadline)
     bar = tqdm(total=args.steps, initial=step, disable=rank != 0, dynamic_ncols=True)
     it = iter(loader)
     try:
         while step < args.steps:
-            now = time.time()
-            late = (args.minutes is not None and now - t_start > args.minutes * 60) or (args.deadline is not None and now > args.deadline)
-            if _should_stop(stop["now"] or late, world, device):
+            if _should_stop(stop["now"] or time.time() > deadline, world, device):
                 break
             batch, failures = None, 0
             while batch is None:  # (retried here, not by the outer loop: its stop check is a collective)
