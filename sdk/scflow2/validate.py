@@ -8,8 +8,10 @@ from __future__ import annotations
 import numpy as np
 
 from .errors import InputError
+from .geometry.se3 import nearest_rotation
 
-ROTATION_TOL = 1e-6
+ROTATION_TOL = 1e-3  # poses from files are rigid only to their text or float32 precision (5 digits: ~1e-5)
+ROTATION_EXACT = 1e-12  # rigid to float64 rounding: returned unchanged
 MIN_DEPTH_M = 0.01  # an object closer than 1 cm to the camera centre is rejected
 MIN_MEDIAN_DEPTH_M = 0.05  # a depth image whose median valid depth is below 5 cm is mis-scaled
 
@@ -34,28 +36,46 @@ def check_K(K, name: str = "K") -> np.ndarray:
     return K
 
 
+def rotation_deviation(T) -> float:
+    """T: (4, 4) pose or (3, 3) rotation -> max |R^T R - I| (0 for an exact rotation)."""
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape not in ((4, 4), (3, 3)):
+        raise InputError(f"rotation_deviation needs a (4, 4) pose or a (3, 3) rotation, got shape {T.shape}.")
+    R = T[:3, :3]
+    return float(np.abs(R.T @ R - np.eye(3)).max())
+
+
 def check_pose(T, name: str = "pose") -> np.ndarray:
-    """T: (4, 4) rigid transform (orthonormal R with det +1, last row [0, 0, 0, 1]) -> float64."""
+    """T: (4, 4) T_cam_obj, R orthonormal with det +1 up to ROTATION_TOL, last row [0, 0, 0, 1]
+    -> float64 copy with R projected onto SO(3) (SVD) when it deviates by more than
+    ROTATION_EXACT; an already rigid pose comes back bit-identical."""
     T = np.asarray(T)
     if T.shape != (4, 4):
-        raise InputError(f"{name} must be a (4, 4) matrix T_cam_obj, got shape {T.shape}.")
+        hint = " (a 3x4 [R | t]? append the row [0, 0, 0, 1])" if T.shape == (3, 4) else ""
+        raise InputError(f"{name} must be a (4, 4) matrix T_cam_obj, got shape {T.shape}{hint}.")
     if not np.issubdtype(T.dtype, np.number):
         raise InputError(f"{name} must be numeric, got dtype {T.dtype}.")
-    T = T.astype(np.float64)
+    T = T.astype(np.float64)  # a copy: the caller's array is never changed
     if not np.all(np.isfinite(T)):
         raise InputError(f"{name} contains NaN or inf; pass a finite rigid transform.")
-    R = T[:3, :3]
-    err = np.abs(R.T @ R - np.eye(3)).max()
-    (a, b, c), (d, e, f), (g, h, i) = R.tolist()
-    det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
-    if err > ROTATION_TOL or abs(det - 1) > ROTATION_TOL:
-        raise InputError(
-            f"{name} is not rigid: R^T R deviates from I by {err:.2e}, det(R) = "
-            f"{det:.6f} (need orthonormal R with det +1 within {ROTATION_TOL:g}); "
-            "re-orthonormalise it (e.g. with an SVD) before calling."
-        )
     if np.abs(T[3] - (0.0, 0.0, 0.0, 1.0)).max() > 1e-5:
         raise InputError(f"{name} must have last row [0, 0, 0, 1], got {T[3].tolist()}.")
+    R = T[:3, :3]
+    err, det = rotation_deviation(T), float(np.linalg.det(R))
+    if err > ROTATION_TOL:
+        raise InputError(
+            f"{name} is not rigid: R^T R deviates from I by {err:.2e} (accepted up to {ROTATION_TOL:g}, "
+            f"then projected onto SO(3)); det(R) = {det:.4f}. Pass a rotation matrix, not a scaled or "
+            "sheared one (scale folded into R? rows and columns of a 3x4 / 4x4 mixed up?)."
+        )
+    if det < 0:
+        raise InputError(
+            f"{name} has a reflection (det(R) = {det:.4f}), not a rotation: a left-handed frame or a "
+            "flipped axis; negate that axis (one column of R) so that det(R) = +1."
+        )
+    T[3] = (0.0, 0.0, 0.0, 1.0)
+    if err > ROTATION_EXACT:
+        T[:3, :3] = nearest_rotation(R)
     return T
 
 
