@@ -23,7 +23,7 @@ from scflow2.overlay import AFTER_BGR, BEFORE_BGR, GT_BGR, draw_overlay
 from scflow2_training.bench import sweep
 from scflow2_training.bench.frames import make_frames, zoo_sources
 from scflow2_training.bench.sweep import evaluate_pose
-from scflow2_training.sample import SampleConfig, jitter_pose
+from scflow2_training.data.sample import SampleConfig, jitter_pose
 
 NO_RESCUE_BGR = (0, 160, 255)  # orange
 PANELS, SIDE = 4, 320

@@ -1,8 +1,8 @@
-"""Equal-compute comparison of how an iteration's pose update is formed (issue: model and training).
+"""Equal-compute comparison of how an iteration's pose update is formed.
 
 Each variant trains from scratch with the same seed, data stream, schedule and number of steps
 (so the same samples and, up to the mode's own cost, the same compute), then the validation
-history (novel meshes, paper jitter, `training/evaluate.py`) is tabulated and plotted.
+history (novel meshes, paper jitter, `training/loop/evaluate.py`) is tabulated and plotted.
 
     python benchmarks/pose_update_modes.py --steps 1200 --val-every 300 --out benchmarks/pose_update_modes
 
@@ -73,7 +73,7 @@ def main(argv=None) -> None:
              f"Each variant: trained from scratch, seed 0, batch 8, the same sample stream and schedule (warm-up "
              f"{args.warmup}, cosine to {args.steps}), 4 training iterations; validation = 64 novel-mesh samples "
              f"(held-out handle family and split), paper jitter, initial median ADD {init:.1f} mm, evaluated at 4 "
-             "iterations. CPU only (2 cores shared with data workers).", "",
+             "iterations. CPU only.", "",
              "| variant | s/step | pose loss first -> last | " + " | ".join(f"ADD @{s} (mm)" for s in steps)
              + " | ADD<0.1d @last | improved @last |", "|" + "---|" * (len(steps) + 5)]
     for name, s in summary.items():

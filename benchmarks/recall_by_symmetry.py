@@ -5,7 +5,7 @@ differs from its ADD (the reports do not store the flag; the counts match their
 "N of M instances are symmetric" line). A second table pools all instances per method, with a
 95 % bootstrap interval (10,000 resamples of the instances, seed 0; EVALUATION.md asks for one
 when methods are close). A third splits them by novelty: meshes of the procedural family held out of
-training whole (train.VAL_FAMILIES: never seen in any form) against unseen meshes of the families
+training whole (data.zoo.VAL_FAMILIES: never seen in any form) against unseen meshes of the families
 (and registry sources) that training did see.
 
     python benchmarks/recall_by_symmetry.py benchmarks/paper_jitter_heldout/seed1 benchmarks/paper_jitter_heldout/seed2
@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from scflow2_training.train import VAL_FAMILIES
+from scflow2_training.data.zoo import VAL_FAMILIES
 
 HELD_OUT_PREFIXES = tuple(f"proc_{f.value}_" for f in VAL_FAMILIES)  # procedural mesh names: proc_<family>_<n>
 

@@ -1,9 +1,9 @@
-"""Paired cost of the multi-start rescue where it runs (session 11's 10 starts against session
-10's 6 and no rescue), in one process on the same sessions, interleaved: the demo frame from
-45 deg / 20 mm off (seed 17, as `scflow2 bench refine`'s "rescue" key), then from its own
-initial pose (no rescue runs there).
+"""Paired cost of the multi-start rescue where it runs (the default 10 starts against 6 starts,
+without the shifted starts and not after the guard, and no rescue), in one process on the same
+onnxruntime sessions, interleaved: the demo frame from 45 deg / 20 mm off (seed 17, as
+`scflow2 bench refine`'s "rescue" key), then from its own initial pose (no rescue runs there).
 
-    cd /tmp && python /work/main/benchmarks/rescue_cost.py
+    python benchmarks/rescue_cost.py
 """
 import numpy as np
 from dataclasses import replace
@@ -14,7 +14,7 @@ from scflow2.geometry import perturb_pose
 f = sample_frame(0)
 ref = PoseRefiner.from_onnx(scflow2.default_model_dir())
 T0 = perturb_pose(f.T_gt, 45.0, 0.02, np.random.default_rng(17))
-cfgs = {"session11 (10 starts)": ref.config.hypotheses, "session10 (6 starts)": HypothesisConfig(shift_diameters=0.0, after_guard=False),
+cfgs = {"default (10 starts)": ref.config.hypotheses, "6 starts": HypothesisConfig(shift_diameters=0.0, after_guard=False),
         "off": HypothesisConfig(enabled=False)}
 refs = {k: PoseRefiner(ref.folder, ref.graphs, ref.manifest, replace(ref.config, hypotheses=h)) for k, h in cfgs.items()}
 times = {k: [] for k in refs}

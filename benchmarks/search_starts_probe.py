@@ -1,4 +1,4 @@
-"""Probe (session 11, not part of the refiner): a translation search for the small objects the
+"""Probe (not part of the refiner): a translation search for the small objects the
 refiner still misses. The initial pose moved on a 5 x 5 x 5 grid (+-0.6 diameters along the
 camera's x and y, +-15 % of the distance along z), each scored by score.pose_score (stride 4) in
 a crop 2.2 x the object's projected size; the 3 best are then refined in full (refine() from
@@ -16,7 +16,7 @@ from scflow2.refine.score import pose_score
 from scflow2.refine.crop import crop_box_from_pose, warp_depth
 from scflow2_training.bench.frames import make_frames, zoo_sources
 from scflow2_training.bench.sweep import PAPER_JITTER_TAG
-from scflow2_training.sample import SampleConfig, jitter_pose
+from scflow2_training.data.sample import SampleConfig, jitter_pose
 seed, n = int(sys.argv[1]), int(sys.argv[2]); only = [int(x) for x in sys.argv[3].split(",")]
 frames = make_frames(zoo_sources(registry_cache=Path("cache/meshes")), n, seed=seed, progress=False)
 ref = PoseRefiner.from_onnx("sdk/scflow2/models/default")

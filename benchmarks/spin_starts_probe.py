@@ -1,4 +1,4 @@
-"""Probe (session 11, not part of the refiner): for paper-jitter frames whose refined pose misses
+"""Probe (not part of the refiner): for paper-jitter frames whose refined pose misses
 ADD < 0.1 d, refine again from that pose turned -60 / -30 / +30 / +60 deg about the mesh's
 principal axis (the eigenvector of the point covariance whose eigenvalue stands apart) and print
 each result's ADD / d and score, next to the returned pose's and the ground truth's score.
@@ -13,7 +13,7 @@ from scflow2.geometry.se3 import make_pose, so3_exp
 from scflow2.refine.score import pose_score
 from scflow2_training.bench.frames import make_frames, zoo_sources
 from scflow2_training.bench.sweep import PAPER_JITTER_TAG
-from scflow2_training.sample import SampleConfig, jitter_pose
+from scflow2_training.data.sample import SampleConfig, jitter_pose
 seed, n = int(sys.argv[1]), int(sys.argv[2]); only = [int(x) for x in sys.argv[3].split(",")] if len(sys.argv) > 3 else None
 frames = make_frames(zoo_sources(registry_cache=Path("cache/meshes")), n, seed=seed, progress=False)
 ref = PoseRefiner.from_onnx("sdk/scflow2/models/default")

@@ -1,10 +1,10 @@
-"""Paired cost of the turn check (HypothesisConfig.turn_deg, sessions 12-13): the default
+"""Paired cost of the turn check (HypothesisConfig.turn_deg): the default
 refiner against the same with the turns screened by a cheap polish (turn_screen_stride=4, opt-in)
 and without the check (turn_deg=0), in one process on the same onnxruntime sessions, interleaved,
 on the demo frame from its own initial pose and from 10 deg / 10 mm and 45 deg / 20 mm off
 (seeds 3 and 17). Prints median totals, the turn check's own median and which candidate won.
 
-    cd /tmp && python /work/main/benchmarks/turn_cost.py [REPEATS]
+    python benchmarks/turn_cost.py [REPEATS]
 """
 import sys
 from dataclasses import replace

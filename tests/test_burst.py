@@ -1,7 +1,7 @@
-"""The GPU burst kit (training/burst.py, training/burst_run.sh): the data shard round-trips the
-registry cache, bad caches and unsafe archives fail clearly, the run script trains from the
-bundled checkpoint on the CPU, and the tracked tree leaves room for the kit under the device
-tool's transfer limit."""
+"""Training on an offline accelerator machine with a transfer-size limit (training/offline/kit.py,
+training/offline/run.sh): the data shard round-trips the registry cache, bad caches and unsafe
+archives fail clearly, the run script trains from the bundled checkpoint on the CPU, and the
+tracked tree leaves room for the kit under the transfer limit."""
 
 from __future__ import annotations
 
@@ -18,10 +18,11 @@ import pytest
 torch = pytest.importorskip("torch")
 trimesh = pytest.importorskip("trimesh")
 
-from scflow2_training.burst import KIT_BYTES, SHARD_NAME, TRANSFER_LIMIT_BYTES, main, pack_shard, pinned, transfer_bytes, unpack_shard  # noqa: E402
-from scflow2_training.registry import registry_zoo  # noqa: E402
+from scflow2_training.offline.kit import KIT_BYTES, SHARD_NAME, TRANSFER_LIMIT_BYTES, main, pack_shard, pinned, transfer_bytes, unpack_shard  # noqa: E402
+from scflow2_training.data.registry import registry_zoo  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
+RUN_SH = "training/offline/run.sh"
 
 
 def _tiny_cache(root: Path) -> Path:
@@ -53,7 +54,7 @@ def test_shard_round_trips_the_registry_cache_without_downloads(tmp_path):
 
 
 def test_pack_names_the_prepare_command_when_the_cache_is_incomplete(tmp_path):
-    with pytest.raises(FileNotFoundError, match="meshes prepare --cache"):
+    with pytest.raises(FileNotFoundError, match="data.zoo prepare --cache"):
         pack_shard(tmp_path / "none", tmp_path / "burst")
     cache = _tiny_cache(tmp_path)
     (cache / "toy" / "toy_box.ply").unlink()
@@ -78,14 +79,14 @@ def _env(tmp_path: Path, burst: Path, out: Path) -> dict:
 
 
 def test_burst_script_trains_from_the_bundled_checkpoint_on_the_cpu(tmp_path):
-    """burst_run.sh without wheels (the packages are installed here): unpack, one training step
+    """run.sh without wheels (the packages are installed here): unpack, one training step
     from the bundled model, the run's files copied to $OUT."""
     burst, out = tmp_path / "burst", tmp_path / "out"
     pack_shard(_tiny_cache(tmp_path), burst)
     out.mkdir()
     env = _env(tmp_path, burst, out)
     start = torch.load(REPO / "training/checkpoints/default/model.pt", map_location="cpu", weights_only=False)["step"]
-    r = subprocess.run(["sh", "training/burst_run.sh", "5", "--steps", str(start + 1), "--zoo", "12", "--batch", "2",
+    r = subprocess.run(["sh", RUN_SH, "5", "--steps", str(start + 1), "--zoo", "12", "--batch", "2",
                         "--workers", "0", "--threads", "1", "--val-every", "1000000"],
                        cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
@@ -97,19 +98,19 @@ def test_burst_script_trains_from_the_bundled_checkpoint_on_the_cpu(tmp_path):
 def test_burst_script_fails_loudly_and_still_returns_the_checkpoint(tmp_path):
     """No --steps: the default schedule (30000) ends before the checkpoint's step, so training
     refuses (it would train nothing and exit 0 otherwise); the script passes the exit status on
-    and still copies the run's last.pt (here a previous burst's) to $OUT."""
+    and still copies the run's last.pt (here a previous run's) to $OUT."""
     burst, out = tmp_path / "burst", tmp_path / "out"
     pack_shard(_tiny_cache(tmp_path), burst)
     out.mkdir()
     (tmp_path / "run").mkdir()
     shutil.copy(REPO / "training/checkpoints/default/model.pt", tmp_path / "run" / "last.pt")
-    r = subprocess.run(["sh", "training/burst_run.sh", "5", "--threads", "1"], cwd=REPO, env=_env(tmp_path, burst, out),
+    r = subprocess.run(["sh", RUN_SH, "5", "--threads", "1"], cwd=REPO, env=_env(tmp_path, burst, out),
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 1, r.stderr[-3000:]
     assert "at or past --steps 30000" in r.stderr and "give a larger --steps" in r.stderr
     assert "training exit status 1" in r.stdout
     assert [p.name for p in out.iterdir()] == ["last.pt"]
-    assert (tmp_path / "site" / "scflow2_training" / "train.py").exists()  # the project itself was installed there
+    assert (tmp_path / "site" / "scflow2_training" / "loop" / "train.py").exists()  # the project itself was installed there
 
 
 def test_wheels_are_pinned_to_the_versions_tested_here():
@@ -120,16 +121,18 @@ def test_wheels_are_pinned_to_the_versions_tested_here():
         "no-such-package-here"]
 
 
-def test_burst_script_usage_errors(tmp_path):
-    r = subprocess.run(["sh", "training/burst_run.sh"], cwd=REPO, capture_output=True, text=True)
-    assert r.returncode == 2 and "usage: sh training/burst_run.sh MINUTES" in r.stderr
-    r = subprocess.run(["sh", "training/burst_run.sh", "5"], cwd=REPO, env={**os.environ, "BURST": str(tmp_path)},
+@pytest.mark.parametrize("script", [RUN_SH, "training/burst_run.sh"])
+def test_burst_script_usage_errors(tmp_path, script):
+    """Both the script and its entry point at training/burst_run.sh."""
+    r = subprocess.run(["sh", script], cwd=REPO, capture_output=True, text=True)
+    assert r.returncode == 2 and f"usage: sh {RUN_SH} MINUTES" in r.stderr
+    r = subprocess.run(["sh", script, "5"], cwd=REPO, env={**os.environ, "BURST": str(tmp_path)},
                        capture_output=True, text=True)
     assert r.returncode == 2 and "burst pack" in r.stderr
 
 
 def test_tracked_tree_leaves_room_for_the_burst_kit(capsys):
-    """The device tool sends the tracked tree plus the carried kit, 64 MiB at most."""
+    """One transfer holds the tracked tree plus the kit sent with it, 64 MiB at most."""
     tree, _ = transfer_bytes(REPO)
     assert tree + KIT_BYTES <= TRANSFER_LIMIT_BYTES, (
         f"tracked tree {tree / 2**20:.1f} MiB + burst kit {KIT_BYTES / 2**20:.0f} MiB > 64 MiB: keep large artefacts out of git")

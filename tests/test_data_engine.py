@@ -25,10 +25,12 @@ from scflow2.refine.inputs import DILATE_FRAC
 from scflow2.render import render
 
 try:
-    from scflow2_training import dataset as D, meshes, preview, sample as SM
+    from scflow2_training.data import dataset as D, meshes, sample as SM
+    from scflow2_training.loop import preview
 except ImportError:  # not installed: import the source folder
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from training import dataset as D, meshes, preview, sample as SM
+    from training.data import dataset as D, meshes, sample as SM
+    from training.loop import preview
 
 S, STRIDE = 128, 8
 G = S // STRIDE

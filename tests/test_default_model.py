@@ -73,7 +73,7 @@ def test_evaluate_command_validates_a_checkpoint(trained, tmp_path, capsys):
     samples (median ADD falls) and the line names the checkpoint and its step."""
     import re
 
-    from scflow2_training.evaluate import main
+    from scflow2_training.loop.evaluate import main
 
     main([str(CHECKPOINT), "--n", "8", "--zoo", "200", "--registry-cache", str(tmp_path / "none")])
     line = capsys.readouterr().out.strip().splitlines()[-1]
@@ -88,7 +88,7 @@ def test_evaluate_symmetric_reports_add_s_for_symmetric_meshes(trained, tmp_path
 
     import torch
 
-    from scflow2_training.evaluate import adds_error, add_error, main
+    from scflow2_training.loop.evaluate import adds_error, add_error, main
 
     P = torch.eye(4).repeat(2, 1, 1)
     P[1, :3, 3] = torch.tensor([0.01, 0.0, 0.0])
@@ -106,7 +106,7 @@ def test_evaluate_by_size_splits_the_samples_by_diameter(trained, tmp_path, caps
 
     import pytest
 
-    from scflow2_training.evaluate import main
+    from scflow2_training.loop.evaluate import main
 
     main([str(CHECKPOINT), "--n", "8", "--zoo", "200", "--registry-cache", str(tmp_path / "none"), "--by-size", "100", "200"])
     lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.strip().startswith("diameter")]

@@ -43,7 +43,8 @@ def test_exp_of_one_twist_equals_the_batched_path(rng, scale):
     one = np.stack([se3_exp(x) for x in xi])
     np.testing.assert_allclose(one, se3_exp(xi), rtol=0, atol=1e-14)
     assert se3_exp(list(xi[0])).shape == (4, 4)
-    assert np.isnan(se3_exp(np.array([0, 0, 0, np.inf, 0, 0]))).any()  # non-finite in: NaN out, no raise
+    with np.errstate(invalid="ignore", over="ignore"):  # inf arithmetic warns on the way to NaN
+        assert np.isnan(se3_exp(np.array([0, 0, 0, np.inf, 0, 0]))).any()  # non-finite in: NaN out, no raise
 
 
 def test_inverse_and_compose(rng):

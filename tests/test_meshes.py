@@ -17,10 +17,10 @@ import pytest
 import trimesh
 
 try:
-    from scflow2_training import meshes, registry
+    from scflow2_training.data import meshes, registry, zoo
 except ImportError:  # not installed: import the source folder
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from training import meshes, registry
+    from training.data import meshes, registry, zoo
 
 FAMILIES = list(meshes.MeshFamily)
 SEEDS = (0, 1, 2, 3)
@@ -261,7 +261,7 @@ def test_importer_on_fake_deb(tmp_path: Path) -> None:
 
 
 def test_importer_error_paths(tmp_path: Path) -> None:
-    with pytest.raises(FileNotFoundError, match="meshes prepare --cache"):
+    with pytest.raises(FileNotFoundError, match="data.zoo prepare --cache"):
         registry.registry_zoo(tmp_path)
     with pytest.raises(FileNotFoundError, match="fakepkg-1.0-"):
         registry.prepare_registry_meshes(tmp_path, [FAKE_WHEEL], allow_download=False)
@@ -273,6 +273,6 @@ def test_importer_error_paths(tmp_path: Path) -> None:
 
 
 def test_cli_bench(capsys: pytest.CaptureFixture[str]) -> None:
-    meshes.main(["bench", "--n", "1"])
+    zoo.main(["bench", "--n", "1"])
     lines = capsys.readouterr().out.splitlines()
     assert len(lines) == len(FAMILIES) and all("median" in line for line in lines)

@@ -13,9 +13,9 @@ from scflow2.geometry import make_pose as np_make_pose  # noqa: E402
 from scflow2.geometry import pose_update_target, random_rotation, rot6d_to_matrix as np_rot6d, se3_exp as np_exp  # noqa: E402
 from scflow2.refine.induced_flow import pose_induced_flow as np_flow  # noqa: E402
 from scflow2.refine.pose_update import compose_pose as np_compose  # noqa: E402
-from scflow2_training.dataset import SyntheticPoseDataset  # noqa: E402
-from scflow2_training.loss import sequence_loss  # noqa: E402
-from scflow2_training.meshes import procedural_zoo  # noqa: E402
+from scflow2_training.data.dataset import SyntheticPoseDataset  # noqa: E402
+from scflow2_training.loop.loss import sequence_loss  # noqa: E402
+from scflow2_training.data.meshes import procedural_zoo  # noqa: E402
 from scflow2_training.model import ModelConfig, PoseUpdateMode, SCFlow2Lite, compose_pose  # noqa: E402
 from scflow2_training.model.config import DepthResidual  # noqa: E402
 from scflow2_training.model.geometry import (  # noqa: E402

@@ -1,4 +1,4 @@
-"""The training command (training/train.py) end to end on a tiny zoo: checkpoints, validation
+"""The training command (training/loop/train.py) end to end on a tiny zoo: checkpoints, validation
 files, exact resume, and changing the iteration count of a trained model.
 
 All steps stay inside the warm-up (--warmup 4), where the learning rate does not depend on
@@ -14,7 +14,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from scflow2_training.train import WORKER_CRASH_SKIP, main  # noqa: E402
+from scflow2_training.loop.train import WORKER_CRASH_SKIP, main  # noqa: E402
 
 
 def _args(run: Path, steps: int, *extra: str) -> list[str]:
@@ -61,7 +61,7 @@ def test_resume_is_exact_and_iterations_can_change(tmp_path):
 
 def test_rho_max_widens_the_training_crops_only(tmp_path, capsys):
     from scflow2_training.model import ModelConfig
-    from scflow2_training.train import parse_args, sample_configs
+    from scflow2_training.loop.train import parse_args, sample_configs
 
     assert parse_args(["--run", "r"]).rho_max == 1.25  # SampleConfig's default range
     train_cfg, val_cfg = sample_configs(ModelConfig(), parse_args(["--run", "r", "--rho-max", "1.6"]))
@@ -77,7 +77,7 @@ def test_rho_max_widens_the_training_crops_only(tmp_path, capsys):
 
 
 def test_a_failing_data_loader_is_restarted_past_the_bad_samples(tmp_path, monkeypatch, capsys):
-    from scflow2_training.dataset import SyntheticPoseDataset
+    from scflow2_training.data.dataset import SyntheticPoseDataset
 
     real, failed = SyntheticPoseDataset.__getitem__, []
 
@@ -97,8 +97,8 @@ def test_a_failing_data_loader_is_restarted_past_the_bad_samples(tmp_path, monke
 def test_a_data_loader_that_keeps_failing_stops_the_run_with_its_checkpoint(tmp_path, monkeypatch):
     """A loader that fails on every restart (a broken setup, or workers killed with the trainer)
     ends the run after LOADER_RESTARTS restarts instead of restarting for ever; last.pt is kept."""
-    from scflow2_training.dataset import SyntheticPoseDataset
-    from scflow2_training.train import LOADER_RESTARTS
+    from scflow2_training.data.dataset import SyntheticPoseDataset
+    from scflow2_training.loop.train import LOADER_RESTARTS
 
     real, calls = SyntheticPoseDataset.__getitem__, []
 

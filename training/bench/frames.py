@@ -20,9 +20,11 @@ from scflow2.geometry.se3 import perturb_pose
 from scflow2.metrics import sample_model_points, symmetry_transforms
 from scflow2.render import PreparedMesh, render
 
-from ..appearance import random_appearance
-from ..sample import SampleConfig, random_camera_and_pose
-from ..scene import object_hole_box, object_pixels, render_observation
+from ..data.appearance import random_appearance
+from ..data.meshes import build_mesh
+from ..data.sample import SampleConfig, random_camera_and_pose
+from ..data.scene import object_hole_box, object_pixels, render_observation
+from ..data.zoo import build_zoo
 from .protocol import FRAME_SEED_TAG, FULL_SIZE, MIN_VISIB_FRACT, N_MODEL_POINTS
 from .symmetry import mesh_symmetries
 
@@ -68,10 +70,8 @@ class MeshSource:
 
 
 def zoo_sources(n_procedural: int = 2000, zoo_seed: int = 0, registry_cache: Path | None = Path("cache/meshes")) -> list[MeshSource]:
-    """The validation split of the training zoo (`train.build_zoo`): meshes the model has never
+    """The validation split of the training zoo (`data.zoo.build_zoo`): meshes the model has never
     seen, including a held-out family; registry meshes join when the cache exists."""
-    from ..train import build_zoo  # imports torch (only for the split definition)
-
     cache = registry_cache if registry_cache is not None and Path(registry_cache).exists() else None
     _, val = build_zoo(n_procedural, zoo_seed, cache)
     return [zoo_entry_source(e, k + 1) for k, e in enumerate(val)]
@@ -79,8 +79,6 @@ def zoo_sources(n_procedural: int = 2000, zoo_seed: int = 0, registry_cache: Pat
 
 def zoo_entry_source(entry, obj_id: int) -> MeshSource:
     """A MeshSource for one training-zoo entry (`meshes.ZooEntry`), built on first use."""
-    from ..meshes import build_mesh
-
     return MeshSource(entry.name, obj_id, lambda: PreparedMesh(build_mesh(entry), name=entry.name, diameter=entry.diameter_m))
 
 

@@ -22,7 +22,7 @@ from scflow2 import HypothesisConfig, RefinerConfig, RegisterConfig
 from scflow2.geometry.se3 import rotation_angle_deg, se3_act
 from scflow2.render import render
 
-from ..scene import SceneConfig
+from ..data.scene import SceneConfig
 from .frames import Frame
 from .protocol import DEFAULT_METHODS, EXTRA_METHODS, GICP_EPSILON, ICP_METHODS
 

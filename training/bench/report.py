@@ -108,7 +108,7 @@ def write_sweep_report(out: Path, res: dict, meta: dict) -> None:
               "toolkit samples at +0.5 px; ~0.002 difference), test depth = the frame's noisy sensor depth, "
               "delta 15 mm, tau 0.05-0.5 d. MSSD / MSPD / ADD on "
               f"{N_MODEL_POINTS} points uniform on the surface; " + _symmetry_note(meta) + " "
-              "Times are wall-clock on this machine under `nice` with other jobs running."]
+              "Times are wall-clock, of one process on the machine that ran the command."]
     for name, per_level in res.get("selection", {}).items():
         lines += ["", f"Which pose `{name}` returned (share of instances) and how often the divergence guard fired:", "",
                   "| level | " + " | ".join(CHOSEN) + " | guard fired |", "|---|" + "---|" * (len(CHOSEN) + 1)]

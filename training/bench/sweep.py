@@ -184,7 +184,7 @@ def run_paper_jitter(frames: Sequence[Frame], methods: dict[str, Method], seed: 
     median_add_ratio (refined / initial ADD per instance)}}, "instances": [...]}."""
     from tqdm import tqdm
 
-    from ..sample import SampleConfig, jitter_pose
+    from ..data.sample import SampleConfig, jitter_pose
 
     T0s = [jitter_pose(np.random.default_rng([seed, PAPER_JITTER_TAG, f.index]), f.T_gt, SampleConfig()) for f in frames]
     init_recs = [{**evaluate_pose(f, T0), "diameter": f.diameter, "time_s": 0.0} for f, T0 in zip(frames, T0s)]

@@ -8,15 +8,12 @@ size and scaled to a diameter drawn uniformly in [MIN_DIAMETER_M, MAX_DIAMETER_M
 
 A zoo entry carries a seed, not a mesh: `build_mesh(entry)` regenerates the same vertices
 in any worker process. The train/val split is by mesh name (hash), optionally holding out
-whole families, because the refiner is judged on shapes it has never seen.
-
-CLI:  python -m scflow2_training.meshes prepare --cache DIR   (registry meshes, cached)
-      python -m scflow2_training.meshes bench --n 20          (generation time per family)
+whole families, because the refiner is judged on shapes it has never seen (the training
+zoo's split, and the command that prepares its registry meshes: `zoo.py`).
 """
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import time
 from dataclasses import dataclass
@@ -405,28 +402,3 @@ def benchmark(n_per_family: int, seed: int = 0) -> dict[MeshFamily, tuple[float,
             faces.append(len(mesh.faces))
         out[family] = (float(np.median(times)), min(faces), max(faces))
     return out
-
-
-def main(argv: Sequence[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m scflow2_training.meshes", description=__doc__.split("\n")[0])
-    sub = parser.add_subparsers(dest="command", required=True)
-    prep = sub.add_parser("prepare", help="download, check, normalise registry meshes into a cache (idempotent)")
-    prep.add_argument("--cache", type=Path, required=True, help="cache folder, e.g. cache/meshes")
-    prep.add_argument("--sources", nargs="+", default=["pybullet", "cgal"], help="registry sources")
-    bench = sub.add_parser("bench", help="time procedural generation per family")
-    bench.add_argument("--n", type=int, default=20, help="meshes per family")
-    args = parser.parse_args(argv)
-    if args.command == "prepare":
-        from .registry import prepare_registry_meshes  # registry imports this module
-
-        t0 = time.perf_counter()
-        entries = prepare_registry_meshes(args.cache, tuple(args.sources))
-        counts = {s: sum(e.name.startswith(f"{s}_") for e in entries) for s in args.sources}
-        print(f"{len(entries)} meshes in {args.cache} {counts} ({time.perf_counter() - t0:.1f} s)")
-    else:
-        for family, (ms, lo, hi) in benchmark(args.n).items():
-            print(f"{family.value:18s} median {ms:6.1f} ms  faces {lo}-{hi}")
-
-
-if __name__ == "__main__":
-    main()

@@ -355,7 +355,7 @@ def registry_zoo(cache_dir: Path | str, sources: Sequence[str] | None = None) ->
     cache_dir = Path(cache_dir)
     if not (cache_dir / MANIFEST_NAME).exists():
         raise FileNotFoundError(
-            f"no {MANIFEST_NAME} in {cache_dir}; run: python -m scflow2_training.meshes prepare --cache {cache_dir}"
+            f"no {MANIFEST_NAME} in {cache_dir}; run: python -m scflow2_training.data.zoo prepare --cache {cache_dir}"
         )
     return [
         ZooEntry(

@@ -1,6 +1,6 @@
 """Preview of the synthetic training data: a contact sheet and the data-engine throughput.
 
-    python -m scflow2_training.preview --out DIR [--n 6] [--seed 0] [--start 0]
+    python -m scflow2_training.loop.preview --out DIR [--n 6] [--seed 0] [--start 0]
                                        [--throughput-samples 30] [--throughput-workers 2]
 
 Writes DIR/contact_sheet.png, one row per sample of SyntheticPoseDataset over a procedural
@@ -41,8 +41,8 @@ import torch
 from scflow2.geometry.se3 import rotation_angle_deg
 from scflow2.refine.inputs import DILATE_FRAC
 
-from .dataset import Curriculum, SyntheticPoseDataset
-from .meshes import procedural_zoo, split_zoo
+from ..data.dataset import Curriculum, SyntheticPoseDataset
+from ..data.meshes import procedural_zoo, split_zoo
 
 STAGES = ("mesh+distractor", "camera+jitter+box", "appearance", "render_observation", "reference render",
           "grid render", "crop_inputs", "flow+validity", "to torch")
@@ -308,7 +308,7 @@ def build_dataset(seed: int, zoo_size: int, start: int) -> SyntheticPoseDataset:
 
 
 def main(argv: Sequence[str] | None = None) -> None:
-    p = argparse.ArgumentParser(prog="python -m scflow2_training.preview", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="python -m scflow2_training.loop.preview", description=__doc__.split("\n")[0])
     p.add_argument("--out", type=Path, required=True, help="output folder (contact_sheet.png)")
     p.add_argument("--n", type=int, default=6, help="samples (rows) in the sheet")
     p.add_argument("--seed", type=int, default=0)

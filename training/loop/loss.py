@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import torch
 
-from .model.geometry import transform
+from ..model.geometry import transform
 
 GAMMA = 0.8
 W_POSE = 10.0

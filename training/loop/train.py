@@ -9,7 +9,7 @@ the same sample stream. Metrics go to `metrics.jsonl`, curves to `curves.png`. C
 when present; under torchrun each rank draws its own sample stream (DDP).
 `--minutes N` is the time-boxed mode for short GPU bursts: train N minutes from the latest
 checkpoint in --run (or --init), then write the checkpoint and stop (`--deadline T`: stop at
-the wall-clock time T instead, as training/burst_run.sh does). A run already at --steps
+the wall-clock time T instead, as training/offline/run.sh does). A run already at --steps
 stops with an error (nothing to train).
 """
 
@@ -29,25 +29,13 @@ import torch
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from .dataset import Curriculum, SyntheticPoseDataset
+from ..data.dataset import Curriculum, SyntheticPoseDataset
+from ..data.sample import SampleConfig
+from ..data.zoo import build_zoo
+from ..model import ModelConfig, PoseUpdateMode, SCFlow2Lite
+from ..model.config import DepthResidual
 from .evaluate import validate
 from .loss import sequence_loss
-from .meshes import MeshFamily, procedural_zoo, split_zoo
-from .model import ModelConfig, PoseUpdateMode, SCFlow2Lite
-from .model.config import DepthResidual
-from .registry import registry_zoo
-from .sample import SampleConfig
-
-VAL_FAMILIES = (MeshFamily.HANDLE,)  # whole family held out: validation shapes are novel
-
-
-def build_zoo(n_procedural: int, seed: int, registry_cache: Path | None):
-    """Train/val split by mesh (plus a held-out family). Registry meshes join when cached."""
-    entries = procedural_zoo(n_procedural, seed)
-    if registry_cache is not None and (registry_cache / "manifest.json").exists():
-        entries += registry_zoo(registry_cache)
-    return split_zoo(entries, val_families=VAL_FAMILIES)
-
 
 WORKER_CRASH_SKIP = 16  # batches skipped when a worker dies (the prefetch window holds the bad sample)
 LOADER_RESTARTS = 3  # consecutive data-loader failures before the run stops (a broken setup, not a bad sample)
@@ -55,7 +43,7 @@ DDP_TIMEOUT_MIN = 30  # collectives wait this long (the other ranks wait while r
 
 
 def _worker_init(_worker_id: int) -> None:
-    """One thread per worker for OpenCV and torch (2 workers share 2 cores with the trainer)."""
+    """One thread per worker for OpenCV and torch (the workers share the CPU cores with the trainer)."""
     import cv2
 
     cv2.setNumThreads(1)
@@ -290,7 +278,7 @@ def main(argv=None) -> None:
         if rank == 0:
             save(last, model, opt, step, cfg, args, history, best, skipped)
             plot_curves(history, args.run / "curves.png")
-            print(f"saved {last} at step {step} ({(time.time() - t_start) / 60:.1f} min this session)")
+            print(f"saved {last} at step {step} ({(time.time() - t_start) / 60:.1f} min this run)")
         bar.close()
         if world > 1:
             torch.distributed.destroy_process_group()

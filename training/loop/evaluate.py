@@ -7,9 +7,9 @@ import numpy as np
 import torch
 from torch.utils.data import default_collate
 
-from .dataset import SyntheticPoseDataset
-from .model.geometry import transform
-from .sample import SampleConfig
+from ..data.dataset import SyntheticPoseDataset
+from ..data.sample import SampleConfig
+from ..model.geometry import transform
 
 _VAL_CACHE: dict = {}
 VAL_SEED = 987_654
@@ -102,8 +102,8 @@ def main(argv=None) -> None:
     from dataclasses import replace
     from pathlib import Path
 
-    from .model import ModelConfig, SCFlow2Lite
-    from .train import build_zoo
+    from ..data.zoo import build_zoo
+    from ..model import ModelConfig, SCFlow2Lite
 
     p = argparse.ArgumentParser(prog="python -m scflow2_training.evaluate", description=main.__doc__.split("\n")[0])
     p.add_argument("checkpoints", nargs="+", type=Path)
@@ -151,7 +151,7 @@ def _symmetric_samples(val_zoo, n: int) -> np.ndarray:
     """(n,) bool: does each validation sample's mesh have a symmetry (bench/symmetry.py)?"""
     from tqdm import tqdm
 
-    from .bench.frames import zoo_entry_source
+    from ..bench.frames import zoo_entry_source
 
     entries = sample_meshes(val_zoo, n)
     unique = {e.name: e for e in entries}

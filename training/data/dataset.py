@@ -19,7 +19,7 @@ from scflow2.render import PreparedMesh
 from .appearance import random_appearance
 from .meshes import ZooEntry, build_mesh
 from .registry import check_allowed
-from .sample import SampleConfig, _no_lap, make_sample
+from .sample import SampleConfig, make_sample, no_lap
 
 
 MESH_CACHE_SIZE = 512  # prepared meshes (with BVH) kept per worker process
@@ -81,7 +81,7 @@ class SyntheticPoseDataset(Dataset):
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
         return {k: torch.from_numpy(np.asarray(v)) for k, v in self.sample_arrays(i).items()}
 
-    def sample_arrays(self, i: int, lap=_no_lap, parts: dict | None = None) -> dict[str, np.ndarray]:
+    def sample_arrays(self, i: int, lap=no_lap, parts: dict | None = None) -> dict[str, np.ndarray]:
         """Sample i as numpy arrays (what __getitem__ converts). lap / parts: see
         `sample.make_sample`; parts also receives the mesh, the config and the distractor count."""
         index = self.start + int(i)

@@ -1,22 +1,22 @@
 #!/bin/sh
-# A short training burst on a borrowed, offline GPU machine (training/burst.py says how the
-# burst folder is made; name `burst` in the device call's carry). From the repository root:
-#     sh training/burst_run.sh MINUTES --steps N [TRAIN ARGS ...]
-# e.g. sh training/burst_run.sh 9 --steps 45000 --lr 6e-4
+# Training on an offline accelerator machine (training/offline/kit.py says how the burst folder
+# is made; send `burst` along with the working tree). From the repository root there:
+#     sh training/offline/run.sh MINUTES --steps N [TRAIN ARGS ...]
+# e.g. sh training/offline/run.sh 9 --steps 45000 --lr 6e-4
 # MINUTES is the whole script's wall-clock budget (install, unpack, building the mesh zoo,
 # training, the last save and the copy): training stops RESERVE_S (default 45) seconds before it
 # (train.py --deadline), and a `timeout` net ends a hung run 60 s after that; keep MINUTES a
-# minute under the device call's timeout_s. --steps is the schedule's total and must exceed the
-# checkpoint's step (the bundled model is at 37500; train.py refuses otherwise).
+# minute under the time the machine is given for the run. --steps is the schedule's total and
+# must exceed the checkpoint's step (the bundled model is at 37500; train.py refuses otherwise).
 # Installs burst/wheels (if packed) and this project into /tmp/site (SITE), unpacks
 # burst/meshes.tar.gz into cache/meshes (CACHE), trains from the bundled checkpoint (or from
-# runs/burst/last.pt when a previous burst on the same machine left one; RUN), and copies the
+# runs/burst/last.pt when a previous run on the same machine left one; RUN), and copies the
 # run's last.pt, metrics.jsonl and curves.png to $OUT (when set) whatever training's exit status,
 # which is the script's.
 set -eu
 T0=$(date +%s)
 if [ $# -lt 1 ]; then
-    echo "usage: sh training/burst_run.sh MINUTES --steps N [TRAIN ARGS ...]" >&2
+    echo "usage: sh training/offline/run.sh MINUTES --steps N [TRAIN ARGS ...]" >&2
     exit 2
 fi
 MINUTES=$1
@@ -26,7 +26,7 @@ RUN=${RUN:-runs/burst}
 CACHE=${CACHE:-cache/meshes}
 SITE=${SITE:-/tmp/site}
 RESERVE_S=${RESERVE_S:-45}
-[ -f "$BURST/meshes.tar.gz" ] || { echo "no $BURST/meshes.tar.gz: run 'python -m scflow2_training.burst pack' here first and carry $BURST" >&2; exit 2; }
+[ -f "$BURST/meshes.tar.gz" ] || { echo "no $BURST/meshes.tar.gz: run 'python -m scflow2_training.burst pack' first and send $BURST along" >&2; exit 2; }
 install() { python3 -m pip install -q --upgrade --no-index --no-deps --no-compile --no-cache-dir --no-build-isolation --target "$SITE" "$@"; }
 if ls "$BURST"/wheels/*.whl >/dev/null 2>&1; then
     install "$BURST"/wheels/*.whl .

@@ -84,8 +84,8 @@ def initial_pose_and_crop(rng: np.random.Generator, mesh: PreparedMesh, K: np.nd
     return T0, box, rho
 
 
-def _no_lap(_stage: str) -> None:
-    pass
+def no_lap(_stage: str) -> None:
+    """The default `lap` of make_sample: no stage timing."""
 
 
 def make_sample(
@@ -94,7 +94,7 @@ def make_sample(
     model_points: np.ndarray,
     cfg: SampleConfig,
     distractors: list[tuple[PreparedMesh, Appearance]] = (),
-    lap=_no_lap,
+    lap=no_lap,
     parts: dict | None = None,
 ) -> dict[str, np.ndarray]:
     """Build one sample for `mesh` (its own appearance randomised). model_points: (N, 3)
