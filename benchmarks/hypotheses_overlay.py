@@ -20,10 +20,8 @@ import numpy as np
 
 from scflow2 import HypothesisConfig, PoseRefiner, RefinerConfig, default_model_dir
 from scflow2.overlay import AFTER_BGR, BEFORE_BGR, GT_BGR, draw_overlay
-from scflow2_training.bench import sweep
-from scflow2_training.bench.frames import make_frames, zoo_sources
+from scflow2_training.bench.frames import make_frames, paper_jitter_pose, zoo_sources
 from scflow2_training.bench.sweep import evaluate_pose
-from scflow2_training.data.sample import SampleConfig, jitter_pose
 
 NO_RESCUE_BGR = (0, 160, 255)  # orange
 PANELS, SIDE = 4, 320
@@ -39,7 +37,7 @@ def main(n: int = 64, out: str = "benchmarks/hypotheses_overlay.png", mode: str 
     off = PoseRefiner.from_onnx(default_model_dir(), config=off_cfg)
     panels = []
     for f in frames:
-        T0 = jitter_pose(np.random.default_rng([seed, sweep.PAPER_JITTER_TAG, f.index]), f.T_gt, SampleConfig())
+        T0 = paper_jitter_pose(f, seed)
         a = off.refine(f.rgb, f.depth, f.K, f.mesh, T0)
         b = on.refine(f.rgb, f.depth, f.K, f.mesh, T0, mask=f.mask if mode == "mask" else None)
         ok = lambda T: evaluate_pose(f, T)["add_m"] < 0.1 * f.diameter  # noqa: E731

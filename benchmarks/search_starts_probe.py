@@ -14,9 +14,7 @@ from scflow2.metrics import add as add_m, adds
 from scflow2.geometry.se3 import make_pose
 from scflow2.refine.score import pose_score
 from scflow2.refine.crop import crop_box_from_pose, warp_depth
-from scflow2_training.bench.frames import make_frames, zoo_sources
-from scflow2_training.bench.sweep import PAPER_JITTER_TAG
-from scflow2_training.data.sample import SampleConfig, jitter_pose
+from scflow2_training.bench.frames import make_frames, paper_jitter_pose, zoo_sources
 seed, n = int(sys.argv[1]), int(sys.argv[2]); only = [int(x) for x in sys.argv[3].split(",")]
 frames = make_frames(zoo_sources(registry_cache=Path("cache/meshes")), n, seed=seed, progress=False)
 ref = PoseRefiner.from_onnx("sdk/scflow2/models/default")
@@ -25,7 +23,7 @@ def err(f, T):  # ADD / d (ADD-S for symmetric meshes)
     return e / f.diameter
 for f in frames:
     if f.index not in only: continue
-    T0 = jitter_pose(np.random.default_rng([seed, PAPER_JITTER_TAG, f.index]), f.T_gt, SampleConfig())
+    T0 = paper_jitter_pose(f, seed)
     pm, c = ref.prepare_mesh(f.mesh).centred
     C = make_pose(np.eye(3), c); P0 = T0 @ C
     box = crop_box_from_pose(pm, f.K, P0, 2.2, 128)

@@ -11,9 +11,7 @@ from scflow2 import PoseRefiner
 from scflow2.metrics import add as add_m
 from scflow2.geometry.se3 import make_pose, so3_exp
 from scflow2.refine.score import pose_score
-from scflow2_training.bench.frames import make_frames, zoo_sources
-from scflow2_training.bench.sweep import PAPER_JITTER_TAG
-from scflow2_training.data.sample import SampleConfig, jitter_pose
+from scflow2_training.bench.frames import make_frames, paper_jitter_pose, zoo_sources
 seed, n = int(sys.argv[1]), int(sys.argv[2]); only = [int(x) for x in sys.argv[3].split(",")] if len(sys.argv) > 3 else None
 frames = make_frames(zoo_sources(registry_cache=Path("cache/meshes")), n, seed=seed, progress=False)
 ref = PoseRefiner.from_onnx("sdk/scflow2/models/default")
@@ -22,7 +20,7 @@ def add(f, T):  # ADD / d
     return e / f.diameter
 for f in frames:
     if only and f.index not in only: continue
-    T0 = jitter_pose(np.random.default_rng([seed, PAPER_JITTER_TAG, f.index]), f.T_gt, SampleConfig())
+    T0 = paper_jitter_pose(f, seed)
     r = ref.refine(f.rgb, f.depth, f.K, f.mesh, T0)
     if add(f, r.pose) < 0.1: continue
     pm, cc = ref.prepare_mesh(f.mesh).centred

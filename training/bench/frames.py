@@ -22,10 +22,10 @@ from scflow2.render import PreparedMesh, render
 
 from ..data.appearance import random_appearance
 from ..data.meshes import build_mesh
-from ..data.sample import SampleConfig, random_camera_and_pose
+from ..data.sample import SampleConfig, jitter_pose, random_camera_and_pose
 from ..data.scene import object_hole_box, object_pixels, render_observation
 from ..data.zoo import build_zoo
-from .protocol import FRAME_SEED_TAG, FULL_SIZE, MIN_VISIB_FRACT, N_MODEL_POINTS
+from .protocol import FRAME_SEED_TAG, FULL_SIZE, MIN_VISIB_FRACT, N_MODEL_POINTS, PAPER_JITTER_TAG
 from .symmetry import mesh_symmetries
 
 
@@ -176,6 +176,12 @@ def initial_poses(frames: Sequence[Frame], level: float, seed: int) -> list[np.n
     """perturb_pose(T_gt, L deg, L mm) with rng np.random.default_rng([seed, L, i]) per instance."""
     return [perturb_pose(f.T_gt, float(level), level / 1000.0, np.random.default_rng([seed, int(level), f.index]))
             for f in frames]
+
+
+def paper_jitter_pose(frame: Frame, seed: int) -> np.ndarray:
+    """(4, 4) initial pose drawn like the paper's training jitter (sample.jitter_pose, SampleConfig())
+    with rng np.random.default_rng([seed, PAPER_JITTER_TAG, frame.index])."""
+    return jitter_pose(np.random.default_rng([seed, PAPER_JITTER_TAG, frame.index]), frame.T_gt, SampleConfig())
 
 
 def frame_estimates(frames: Sequence[Frame], poses: Sequence[np.ndarray],

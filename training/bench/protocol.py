@@ -25,6 +25,7 @@ ADD_THRESHOLD = 0.1  # x diameter
 DEGRADED_MARGIN = 0.05  # x diameter: "degraded" = MSSD grew by more than this
 MIN_VISIB_FRACT = 0.1  # BOP19 targets: visible fraction >= 0.1
 FRAME_SEED_TAG = 999_983  # frame rng = default_rng([seed, FRAME_SEED_TAG, i]); init rng = [seed, L, i]
+PAPER_JITTER_TAG = 424_242  # initial-pose rng of --paper-jitter: default_rng([seed, PAPER_JITTER_TAG, i])
 N_BOOTSTRAP = 1000
 GICP_EPSILON = 1e-3
 # The paper's "Impact of pose initialization" table (BOP AR x 100, YCB-V).

@@ -27,7 +27,8 @@ from scflow2.metrics import (
 )
 
 from .frames import (
-    Frame, MeshSource, file_sources, frame_estimates, initial_poses, make_frames, write_initial_csv, zoo_sources,
+    Frame, MeshSource, file_sources, frame_estimates, initial_poses, make_frames, paper_jitter_pose, write_initial_csv,
+    zoo_sources,
 )
 from .methods import Method, Scflow2Method, build_methods, initial_method
 from .protocol import (
@@ -174,9 +175,6 @@ def run_sweep(frames: Sequence[Frame], methods: dict[str, Method], levels: Seque
     return {"aggregates": agg, "instances": records}
 
 
-PAPER_JITTER_TAG = 424_242  # initial-pose rng of --paper-jitter: default_rng([seed, PAPER_JITTER_TAG, i])
-
-
 def run_paper_jitter(frames: Sequence[Frame], methods: dict[str, Method], seed: int = 0, progress: bool = True) -> dict:
     """Initial poses drawn like the paper's training jitter (sample.jitter_pose, SampleConfig()
     defaults: rotation N(0, 15 deg) per axis, translation N(0, (15, 15, 50) mm)) instead of a
@@ -184,9 +182,7 @@ def run_paper_jitter(frames: Sequence[Frame], methods: dict[str, Method], seed: 
     median_add_ratio (refined / initial ADD per instance)}}, "instances": [...]}."""
     from tqdm import tqdm
 
-    from ..data.sample import SampleConfig, jitter_pose
-
-    T0s = [jitter_pose(np.random.default_rng([seed, PAPER_JITTER_TAG, f.index]), f.T_gt, SampleConfig()) for f in frames]
+    T0s = [paper_jitter_pose(f, seed) for f in frames]
     init_recs = [{**evaluate_pose(f, T0), "diameter": f.diameter, "time_s": 0.0} for f, T0 in zip(frames, T0s)]
     per_method: dict[str, list[dict]] = {}
     for name, method in tqdm(methods.items(), desc="paper jitter", disable=not progress, file=sys.stderr):
