@@ -85,21 +85,22 @@ def test_refine_command_takes_a_mask(tmp_path, capsys):
     assert cli_main(args + ["--mask", str(tmp_path / "mask.png")]) == 0
     res = json.loads((tmp_path / "out" / "result.json").read_text())
     assert res["recentred"] and np.linalg.norm(np.array(res["pose"])[:3, 3] - f.T_gt[:3, 3]) < 0.002
-    with pytest.raises(SystemExit, match="cannot read --mask"):
-        cli_main(args + ["--mask", str(tmp_path / "missing.png")])
+    assert cli_main(args + ["--mask", str(tmp_path / "missing.png")]) == 2
+    assert "--mask: no such file" in capsys.readouterr().err
 
 
 def test_refine_command_reports_bad_input_cleanly(tmp_path, capsys):
+    """A mesh in millimetres without --mesh-units mm: exit 2, the hint names the flag."""
     f = sample_frame(1)
     cv2.imwrite(str(tmp_path / "rgb.png"), cv2.cvtColor(f.rgb, cv2.COLOR_RGB2BGR))
     cv2.imwrite(str(tmp_path / "depth.png"), np.round(f.depth * 1000).astype(np.uint16))
-    f.mesh.trimesh.export(tmp_path / "mesh.ply")
-    pose = f.T_init.copy()
-    pose[:3, 3] *= 1000  # millimetres passed as metres
+    mesh_mm = f.mesh.trimesh.copy()
+    mesh_mm.apply_scale(1000.0)
+    mesh_mm.export(tmp_path / "mesh.ply")
     rc = cli_main(["refine", "--rgb", str(tmp_path / "rgb.png"), "--depth", str(tmp_path / "depth.png"),
                    "--K", json.dumps(f.K.tolist()), "--mesh", str(tmp_path / "mesh.ply"),
-                   "--pose", json.dumps(pose.tolist()), "--out", str(tmp_path / "out"), "--depth-scale", "1.0"])
-    assert rc == 1 and "InputError" in capsys.readouterr().err
+                   "--pose", json.dumps(f.T_init.tolist()), "--out", str(tmp_path / "out")])
+    assert rc == 2 and "looks like millimetres: pass --mesh-units mm" in capsys.readouterr().err
 
 
 @pytest.mark.skipif(not LMO_DIR.exists(), reason="shared LM-O frame not available")
@@ -108,8 +109,10 @@ def test_refine_bop_on_real_frame(tmp_path):
     out_csv = tmp_path / "refined.csv"
     rc = cli_main(["refine-bop", "--dataset", str(LMO_DIR), "--results", str(src), "--out", str(out_csv),
                    "--overlays", str(tmp_path / "ov")])
-    assert rc == 0
     rows_in, rows_out = read_results_csv(src), read_results_csv(out_csv)
+    report = (tmp_path / "refined.report.csv").read_text().splitlines()
+    assert len(report) == len(rows_in) + 1
+    assert rc == (0 if all(line.split(",")[3] == "ok" for line in report[1:]) else 3)
     assert len(rows_out) == len(rows_in)
     for a, b in zip(rows_in, rows_out):
         assert (a.scene_id, a.im_id, a.obj_id, a.score) == (b.scene_id, b.im_id, b.obj_id, b.score)

@@ -52,17 +52,29 @@ SETTINGS = {"default": (None, "all"), "threads=1,opt=all": (1, "all"), "threads=
             "threads=2,opt=all": (2, "all")}
 
 
-def bench_refine(model_dir=None, repeats: int = 20, iterations: int = 8, setting: str | None = None) -> dict:
+def bench_refine(model_dir=None, repeats: int = 20, iterations: int | None = None, setting: str | None = None,
+                 quiet: bool = True) -> dict:
     """Median end-to-end `refine` on the 640x480 demo frame with the stage breakdown, and
-    `refine_many` throughput for 8 objects. setting: one of SETTINGS, measured in this process;
-    None = every setting, each in a fresh subprocess (onnxruntime's thread pools are fixed per
-    process: the default shared pool and per-session pools cannot be compared in one)."""
+    `refine_many` throughput for 8 objects. iterations: None = the model's default_iterations;
+    setting: one of SETTINGS, measured in this process; None = every setting, each in a fresh
+    subprocess (onnxruntime's thread pools are fixed per process: the default shared pool and
+    per-session pools cannot be compared in one); quiet: False = a progress line per setting
+    on stderr."""
+    if iterations is None:
+        from . import default_model_dir
+        from .refine.manifest import load_manifest
+
+        iterations = load_manifest(model_dir or default_model_dir()).default_iterations
     if setting is None:
         import subprocess
         import sys
 
         out: dict = {"iterations": iterations, "repeats": repeats, "settings": {}}
-        for name in SETTINGS:
+        t0 = time.perf_counter()
+        for k, name in enumerate(SETTINGS, start=1):
+            if not quiet:
+                print(f"bench refine: setting {k}/{len(SETTINGS)} {name!r} ({repeats} refines of {iterations} iterations, "
+                      f"then refine_many), {time.perf_counter() - t0:.0f} s so far", file=sys.stderr, flush=True)
             cmd = [sys.executable, "-c", "import json, sys; from scflow2.bench import bench_refine; "
                    f"print(json.dumps(bench_refine({str(model_dir) if model_dir else None!r}, {repeats}, {iterations}, {name!r})))"]
             res = json.loads(subprocess.run(cmd, capture_output=True, text=True, check=True).stdout.strip().splitlines()[-1])
@@ -104,20 +116,19 @@ def bench_refine(model_dir=None, repeats: int = 20, iterations: int = 8, setting
 
 def _bench_rescue(ref, f, iterations: int, repeats: int) -> dict:
     """Cost of the multi-start rescue where it runs: refine from 45 deg / 20 mm off (a start
-    whose first pick scores below HypothesisConfig.below for the bundled models of steps 30544
-    and 37500; test_hypotheses_rescue_a_wrong_basin), with and without the rescue."""
+    whose first pick scores below RefinerConfig.multistart_below for the bundled model;
+    test_multistart_rescues_a_wrong_basin), with and without the rescue."""
     from dataclasses import replace
 
     from . import PoseRefiner
     from .geometry import perturb_pose
-    from .refine.hypotheses import HypothesisConfig
 
     T0 = perturb_pose(f.T_gt, 45.0, 0.02, np.random.default_rng(17))
     out = {"start": "demo frame, 45 deg / 20 mm from the ground truth (seed 17)"}
-    for key, hyp in (("with_rescue", ref.config.hypotheses), ("without_rescue", HypothesisConfig(enabled=False))):
-        r2 = PoseRefiner(ref.folder, ref.graphs, ref.manifest, replace(ref.config, hypotheses=hyp))  # same sessions
+    for key, below in (("with_rescue", ref.config.multistart_below), ("without_rescue", 0.0)):
+        r2 = PoseRefiner(ref.folder, ref.graphs, ref.manifest, replace(ref.config, multistart_below=below))  # same sessions
         runs = [r2.refine(f.rgb, f.depth, f.K, f.mesh, T0, iterations=iterations) for _ in range(repeats)]
-        out[key] = {"total_ms": float(np.median([r.timings_ms["total"] for r in runs])), "chosen": runs[-1].chosen}
-        if "hypotheses_network_ms" in runs[-1].timings_ms:
-            out[key]["hypotheses_network_ms"] = float(np.median([r.timings_ms["hypotheses_network_ms"] for r in runs]))
+        out[key] = {"total_ms": float(np.median([r.timings_ms["total"] for r in runs])), "chosen": runs[-1].chosen.value}
+        if "multistart" in runs[-1].timings_ms:
+            out[key]["multistart_ms"] = float(np.median([r.timings_ms["multistart"] for r in runs]))
     return out

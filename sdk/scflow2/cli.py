@@ -1,9 +1,12 @@
-"""Command line: `scflow2 <command>`. Each command is a thin layer over the public API.
+"""Command line: `scflow2 <command>` (or `python -m scflow2 <command>`). Each command is a thin
+layer over the public API.
 
-    scflow2 demo --out DIR                      bundled sample scene, overlay + JSON
-    scflow2 refine --rgb --depth --K --mesh --pose --out DIR
-    scflow2 refine-bop --dataset DIR --results IN.csv --out OUT.csv
-    scflow2 bench render | refine
+    scflow2 demo [--out DIR]                    bundled sample scene, overlay + JSON
+    scflow2 refine --rgb --depth --K --mesh --pose [--out DIR]
+    scflow2 refine-bop --dataset DIR --results IN.csv [--out OUT.csv | DIR]
+    scflow2 bench render | refine | noise-sweep | bop
+
+Poses written by the CLI are T_cam_obj in metres, whatever the input's units.
 """
 
 from __future__ import annotations
@@ -15,7 +18,26 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import Scflow2Error
+from .cli_files import CliInputError
+from .errors import InputError, Scflow2Error
+
+EXIT_OK = 0  # every object's status is OK
+EXIT_ERROR = 1  # the SDK rejected an input or the model, or an output could not be written
+EXIT_USAGE = 2  # a bad flag, or an input file that cannot be read (as argparse)
+EXIT_NOT_OK = 3  # refined, but some object's status is not OK (see --exit-zero)
+DEFAULT_OUT = Path("scflow2_out")
+EXIT_CODES = f"""exit status: {EXIT_OK} every object's status is ok; {EXIT_NOT_OK} refined, but some status is not ok
+(--exit-zero: {EXIT_OK}); {EXIT_USAGE} bad flag or unreadable / malformed input file; {EXIT_ERROR} input or model
+rejected by the refiner, or output not writable. Output poses are T_cam_obj in metres."""
+
+
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """Shows each option's default, except where there is none to show (required, unset, off)."""
+
+    def _get_help_string(self, action):
+        if action.required or action.default is None or action.default is False:
+            return action.help
+        return super()._get_help_string(action)
 
 
 def _model(args):
@@ -25,86 +47,154 @@ def _model(args):
     return PoseRefiner.from_onnx(args.model or default_model_dir(), threads=args.threads, config=config)
 
 
+def _exit_status(all_ok: bool, args) -> int:
+    return EXIT_OK if all_ok or args.exit_zero else EXIT_NOT_OK
+
+
 def _cmd_demo(args) -> int:
     from .demo import run_demo
 
-    r = run_demo(Path(args.out), Path(args.model) if args.model else None)
+    out = Path(args.out)
+    r = run_demo(out, Path(args.model) if args.model else None, threads=args.threads, iterations=args.iterations)
     print(f"status {r['status']}: ADD {r['before']['add_mm']:.1f} -> {r['after']['add_mm']:.1f} mm, "
           f"rotation {r['before']['rot_deg']:.2f} -> {r['after']['rot_deg']:.2f} deg, "
-          f"{r['timings_ms']['total']:.0f} ms; wrote {args.out}/overlay.png and result.json")
-    return 0
+          f"{r['timings_ms']['total']:.0f} ms; wrote {out / 'overlay.png'} and {out / 'result.json'}")
+    return EXIT_OK
 
 
-def _read_matrix(text: str, shape: tuple[int, int], what: str) -> np.ndarray:
-    """A JSON file or inline JSON / whitespace list of numbers -> array of `shape`."""
-    raw = text
-    if len(text) < 1024 and not text.lstrip().startswith("[") and Path(text).is_file():
-        raw = Path(text).read_text()
-    try:
-        vals = np.asarray(json.loads(raw), dtype=np.float64)
-    except (json.JSONDecodeError, ValueError):
-        vals = np.asarray(raw.replace(",", " ").split(), dtype=np.float64)
-    if vals.size != shape[0] * shape[1]:
-        raise SystemExit(f"--{what}: expected {shape[0] * shape[1]} numbers, got {vals.size}")
-    return vals.reshape(shape)
+def _read_image(path: str, flag: str, flags: int):
+    import cv2
+
+    if not Path(path).is_file():
+        raise CliInputError(f"{flag}: no such file {path}.")
+    img = cv2.imread(path, flags)
+    if img is None:
+        raise CliInputError(f"{flag}: OpenCV cannot decode {path}; pass a PNG / JPG (16-bit PNG for depth).")
+    return img
+
+
+def _depth_m(raw: np.ndarray, scale_mm: float, source: str) -> np.ndarray:
+    """raw: (H, W) depth-PNG values; scale_mm: mm per unit -> (H, W) float32 metres, checked."""
+    from .validate import MIN_MEDIAN_DEPTH_M
+
+    if raw.ndim != 2:
+        raise CliInputError(f"--depth has {raw.shape[2]} channels; pass a single-channel depth image (16-bit PNG).")
+    depth = raw.astype(np.float32) * np.float32(scale_mm / 1000.0)
+    valid = depth[depth > 0]
+    median = float(np.median(valid)) if valid.size else 0.0
+    if median > 20.0 or 0 < median < MIN_MEDIAN_DEPTH_M:
+        raise CliInputError(f"--depth: at {scale_mm:g} mm per unit ({source}) the median depth is {median:.3g} m; pass "
+                        "--depth-scale-mm with the millimetres per depth unit (BOP's depth_scale: 1 for a PNG in mm, "
+                        "0.1 for YCB-V and T-LESS) or --camera with the dataset's camera JSON.")
+    return depth
+
+
+def _depth_scale_note(depth: np.ndarray, K: np.ndarray, T: np.ndarray, scale_mm: float) -> str | None:
+    """A note when the depth around the pose's projected origin disagrees with its Z by 3x or more."""
+    z = T[2, 3]
+    u, v = (K @ (T[:3, 3] / z))[:2].round().astype(int)
+    win = depth[max(v - 15, 0):v + 16, max(u - 15, 0):u + 16]
+    vals = win[win > 0]
+    if vals.size < 10:
+        return None
+    ratio = float(np.median(vals)) / z
+    if 1 / 3 < ratio < 3:
+        return None
+    return (f"note: the depth around the object reads {np.median(vals):.2f} m but --pose puts it at Z = {z:.2f} m; "
+            f"if the pose is right, --depth-scale-mm should be about {scale_mm / ratio:.2g} (now {scale_mm:g}).")
 
 
 def _cmd_refine(args) -> int:
     import cv2
 
+    from . import Status
+    from .cli_files import read_camera, read_pose
     from .overlay import AFTER_BGR, BEFORE_BGR, draw_overlay
     from .render import PreparedMesh
 
-    bgr = cv2.imread(args.rgb, cv2.IMREAD_COLOR)
-    raw = cv2.imread(args.depth, cv2.IMREAD_UNCHANGED)
-    if bgr is None or raw is None:
-        raise SystemExit(f"cannot read --rgb {args.rgb} or --depth {args.depth}")
-    rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-    depth = raw.astype(np.float32) * args.depth_scale
-    K = _read_matrix(args.K, (3, 3), "K")
-    pose = _read_matrix(args.pose, (4, 4), "pose")
-    if args.pose_units == "mm":
-        pose[:3, 3] /= 1000.0
-    mask = None
-    if args.mask:
-        mask = cv2.imread(args.mask, cv2.IMREAD_GRAYSCALE)
-        if mask is None:
-            raise SystemExit(f"cannot read --mask {args.mask}")
-    mesh = PreparedMesh(args.mesh, units=args.mesh_units)
-    res = _model(args).refine(rgb, depth, K, mesh, pose, iterations=args.iterations, mask=mask)
+    if args.old_depth_scale is not None:
+        raise CliInputError("--depth-scale (metres per unit) is replaced by --depth-scale-mm, millimetres per unit as BOP "
+                        f"defines it: --depth-scale {args.old_depth_scale:g} is --depth-scale-mm {args.old_depth_scale * 1000:g}.")
+    camera = read_camera(args.K, "--K", im_id=args.im_id)
+    scale_mm, source = args.depth_scale_mm, "--depth-scale-mm"
+    if scale_mm is None:
+        scale_mm, source = (camera.depth_scale_mm, "the camera file's depth_scale") if camera.depth_scale_mm else (1.0, "default")
+    if scale_mm <= 0:
+        raise CliInputError(f"--depth-scale-mm must be positive (mm per depth unit), got {scale_mm:g}.")
+    pose = read_pose(args.pose, "--pose", args.pose_units, im_id=args.im_id, obj_id=args.obj_id, index=args.pose_index)
+    rgb = cv2.cvtColor(_read_image(args.rgb, "--rgb", cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    depth = _depth_m(_read_image(args.depth, "--depth", cv2.IMREAD_UNCHANGED), scale_mm, source)
+    if depth.shape != rgb.shape[:2]:
+        raise CliInputError(f"--depth is {depth.shape[1]}x{depth.shape[0]} but --rgb is {rgb.shape[1]}x{rgb.shape[0]}; "
+                        "pass a depth image registered to the colour image.")
+    mask = None if args.mask is None else _read_image(args.mask, "--mask", cv2.IMREAD_GRAYSCALE)
+    if mask is not None and mask.shape != rgb.shape[:2]:
+        raise CliInputError(f"--mask is {mask.shape[1]}x{mask.shape[0]} but --rgb is {rgb.shape[1]}x{rgb.shape[0]}.")
+    try:
+        mesh = PreparedMesh(args.mesh, units=args.mesh_units)
+    except InputError as exc:
+        raise CliInputError(f"--mesh: {str(exc).replace('pass units=' + repr('mm'), 'pass --mesh-units mm')}") from None
+    if pose.rotation_deviation > 1e-12:
+        print(f"note: --pose rotation deviates from orthonormal by {pose.rotation_deviation:.1e}; projected onto SO(3).",
+              file=sys.stderr)
+    note = _depth_scale_note(depth, camera.K, pose.T_cam_obj, scale_mm)
+    if note:
+        print(note, file=sys.stderr)
+    res = _model(args).refine(rgb, depth, camera.K, mesh, pose.T_cam_obj, iterations=args.iterations, mask=mask)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "result.json").write_text(json.dumps({"status": res.status.value, "message": res.message, "score": res.score,
-                                                 "chosen": res.chosen, "confidence": res.confidence, "recentred": res.recentred,
-                                                 "pose": res.pose.tolist(),
-                                                 "initial_pose": res.initial_pose.tolist(), "timings_ms": res.timings_ms}, indent=2))
-    img = draw_overlay(rgb, K, [(mesh, res.initial_pose, BEFORE_BGR, "before"), (mesh, res.pose, AFTER_BGR, "after")])
+    chosen = getattr(res.chosen, "value", res.chosen)
+    bop_pose = {"cam_R_m2c": res.pose[:3, :3].ravel().tolist(), "cam_t_m2c": (res.pose[:3, 3] * 1000).tolist()}
+    (out / "result.json").write_text(json.dumps({
+        "status": res.status.value, "message": res.message, "score": res.score, "chosen": chosen,
+        "confidence": res.confidence, "recentred": res.recentred, "pose_units": "m", "pose": res.pose.tolist(),
+        "pose_bop_mm": bop_pose, "initial_pose": res.initial_pose.tolist(),
+        "input_rotation_deviation": pose.rotation_deviation, "timings_ms": res.timings_ms}, indent=2))
+    img = draw_overlay(rgb, camera.K, [(mesh, res.initial_pose, BEFORE_BGR, "before"),
+                                       (mesh, res.pose, AFTER_BGR, "after", f"{res.status.value}")])
     cv2.imwrite(str(out / "overlay.png"), img)
-    print(json.dumps({"status": res.status.value, "pose": res.pose.tolist()}))
-    return 0
+    print(json.dumps({"status": res.status.value, "pose_units": "m", "pose": res.pose.tolist()}))
+    if res.status != Status.OK:
+        print(f"scflow2 refine: status {res.status.value} (chosen {chosen}): {res.message}", file=sys.stderr)
+    return _exit_status(res.status == Status.OK, args)
+
+
+def refined_name(results: Path) -> str:
+    """BOP's METHOD_DATASET-SPLIT.csv -> METHOD-scflow2_DATASET-SPLIT.csv (the method names the refinement)."""
+    method, sep, rest = results.stem.partition("_")
+    return f"{method}-scflow2{sep}{rest}.csv"
 
 
 def _cmd_refine_bop(args) -> int:
-    from .refine_bop import refine_bop
+    from .refine_bop import report_path, run_refine_bop
 
-    rows = refine_bop(_model(args), Path(args.dataset), Path(args.results), Path(args.out), split=args.split,
-                      overlay_dir=Path(args.overlays) if args.overlays else None, iterations=args.iterations)
-    print(f"wrote {len(rows)} rows to {args.out}")
-    return 0
+    results = Path(args.results)
+    out = DEFAULT_OUT / refined_name(results) if args.out is None else Path(args.out)
+    if out.suffix.lower() != ".csv":
+        out = out / refined_name(results)
+    model = _model(args)
+    try:
+        run = run_refine_bop(model, Path(args.dataset), results, out, split=args.split,
+                             overlay_dir=Path(args.overlays) if args.overlays else None, iterations=args.iterations)
+    except InputError as exc:  # errors inside an image are reported per row; these are the dataset's and the CSV's
+        raise CliInputError(str(exc)) from None
+    print(f"{run.summary()}; wrote {out} and {report_path(out)}")
+    return _exit_status(run.all_ok, args)
 
 
 def _cmd_bench_render(args) -> int:
     from .bench import bench_render
 
     print(json.dumps(bench_render(args.faces, args.repeats, args.threads_render), indent=2))
-    return 0
+    return EXIT_OK
 
 
 def _cmd_bench_refine(args) -> int:
     from .bench import bench_refine
 
-    print(json.dumps(bench_refine(Path(args.model) if args.model else None, args.repeats, args.iterations), indent=2))
-    return 0
+    print(json.dumps(bench_refine(Path(args.model) if args.model else None, args.repeats, args.iterations, quiet=False),
+                     indent=2))
+    return EXIT_OK
 
 
 def _bench_module():
@@ -112,80 +202,126 @@ def _bench_module():
     try:
         from scflow2_training import bench_noise
     except ImportError as exc:
-        raise SystemExit(f"scflow2 bench noise-sweep/bop need the training extras: pip install torch==2.13.0 "
-                         f"'scflow2[train]' (and open3d for the ICP rows): {exc}") from exc
+        raise SystemExit(f"scflow2 bench noise-sweep/bop need the training extras: pip install torch==2.13.0 --index-url "
+                         f"https://download.pytorch.org/whl/cpu, then 'scflow2[train]' (and open3d for the ICP rows): {exc}") from exc
     return bench_noise
 
 
 def _cmd_bench_noise(args, rest: list[str]) -> int:
     _bench_module().main(rest, prog="scflow2 bench noise-sweep")
-    return 0
+    return EXIT_OK
 
 
 def _cmd_bench_bop(args, rest: list[str]) -> int:
     _bench_module().main_bop(rest, prog="scflow2 bench bop")
-    return 0
+    return EXIT_OK
 
 
 def _model_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", help="model folder (default: the bundled model)")
-    p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads")
-    p.add_argument("--iterations", type=int, default=None, help="refinement iterations (default: the model's)")
+    p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads per session (default: one pool "
+                                                             "of min(2, cores) threads shared by all sessions)")
+    p.add_argument("--iterations", type=int, default=None, help="refinement iterations (default: the model's "
+                                                                "default_iterations)")
 
 
-def _relocate_arg(p: argparse.ArgumentParser) -> None:
+def _refine_args(p: argparse.ArgumentParser) -> None:
+    _model_args(p)
     p.add_argument("--no-relocate", action="store_true",
                    help="do not look for a lost object on the depth edges (RefinerConfig.relocate_below = 0): "
                         "saves ~3 refines' time for each estimate the refiner cannot place, e.g. a wrong detection")
+    p.add_argument("--exit-zero", action="store_true",
+                   help=f"exit {EXIT_OK} even when some status is not ok (default: exit {EXIT_NOT_OK} then)")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="scflow2", description="6D object pose refiner (SCFlow2-Lite).")
-    parser.add_argument("--version", action="store_true", help="print the version and exit")
-    sub = parser.add_subparsers(dest="command")
-    p = sub.add_parser("demo", help="refine the bundled sample scene; write overlay.png and result.json")
-    p.add_argument("--out", required=True)
-    _model_args(p)
-    p.set_defaults(func=_cmd_demo)
-    p = sub.add_parser("refine", help="refine one object pose in one RGB-D image")
+def _add_refine(sub) -> None:
+    p = sub.add_parser("refine", help="refine one object pose in one RGB-D image", formatter_class=_HelpFormatter,
+                       allow_abbrev=False, epilog=EXIT_CODES, description="""\
+Refine one object's pose. Writes OUT/result.json (status, message, chosen, score, "pose": 4x4
+T_cam_obj in metres, "pose_bop_mm": cam_R_m2c / cam_t_m2c in mm) and OUT/overlay.png; prints
+{"status", "pose_units": "m", "pose"}. --K and --pose take a file path or the value inline.""")
     p.add_argument("--rgb", required=True, help="colour image (PNG/JPG)")
-    p.add_argument("--depth", required=True, help="depth image (16-bit PNG)")
-    p.add_argument("--depth-scale", type=float, default=0.001, help="metres per depth unit (0.001 for mm PNGs)")
-    p.add_argument("--K", required=True, help="3x3 intrinsics: JSON file or 9 numbers")
+    p.add_argument("--depth", required=True, help="depth image (16-bit PNG), registered to --rgb")
+    p.add_argument("--depth-scale-mm", type=float, default=None,
+                   help="millimetres per depth unit, as BOP's depth_scale (1 for a PNG in mm, 0.1 for YCB-V and T-LESS); "
+                        "default: the --K camera file's depth_scale, else 1")
+    p.add_argument("--depth-scale", dest="old_depth_scale", type=float, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--K", "--camera", dest="K", required=True,
+                   help="intrinsics: a 3x3 matrix (nested JSON or 9 numbers, file or inline) or BOP camera JSON "
+                        "(camera.json {fx, fy, cx, cy, depth_scale}, a scene_camera.json entry {cam_K, depth_scale}, or a "
+                        "whole scene_camera.json with --im-id)")
+    p.add_argument("--im-id", type=int, default=None, help="image id picking the entry of a whole scene_camera.json / "
+                                                           "scene_gt.json (default: the only one)")
     p.add_argument("--mesh", required=True, help="mesh file (.ply/.obj/.stl)")
-    p.add_argument("--mesh-units", choices=["m", "mm"], default="m")
-    p.add_argument("--pose", required=True, help="4x4 T_cam_obj: JSON file or 16 numbers")
-    p.add_argument("--pose-units", choices=["m", "mm"], default="m", help="units of the pose translation")
+    p.add_argument("--mesh-units", choices=["m", "mm"], default="m", help="units of the mesh vertices (BOP models: mm)")
+    p.add_argument("--pose", required=True,
+                   help="initial T_cam_obj (x_cam = R x_obj + t): a 4x4 or 3x4 [R | t] (nested JSON or 16 / 12 numbers, "
+                        "row-major; t in --pose-units), or BOP JSON in mm: {cam_R_m2c, cam_t_m2c}, one image's list of "
+                        "them, or a whole scene_gt.json with --im-id")
+    p.add_argument("--pose-units", choices=["m", "mm"], default="m",
+                   help="units of a matrix pose's translation (BOP JSON is always mm); the output is metres")
+    p.add_argument("--obj-id", type=int, default=None, help="object id picking a BOP pose from a list (default: the only one)")
+    p.add_argument("--pose-index", type=int, default=None, help="position (0-based) of the BOP pose in the image's list, "
+                                                                "for an object listed more than once")
     p.add_argument("--mask", help="optional mask image of the object's visible pixels (nonzero = object), e.g. a "
                                   "detector's; re-centres an initial pose that misses it")
-    p.add_argument("--out", required=True)
-    _model_args(p)
-    _relocate_arg(p)
+    p.add_argument("--out", default=str(DEFAULT_OUT / "refine"), help="output folder")
+    _refine_args(p)
     p.set_defaults(func=_cmd_refine)
-    p = sub.add_parser("refine-bop", help="refine every row of a BOP results CSV")
-    p.add_argument("--dataset", required=True, help="BOP dataset root (holding test/ and models/)")
-    p.add_argument("--results", required=True, help="input BOP results CSV")
-    p.add_argument("--out", required=True, help="output BOP results CSV")
-    p.add_argument("--split", default="test")
-    p.add_argument("--overlays", help="folder for one before/after overlay PNG per image")
-    _model_args(p)
-    _relocate_arg(p)
+
+
+def _add_refine_bop(sub) -> None:
+    p = sub.add_parser("refine-bop", help="refine every row of a BOP results CSV", formatter_class=_HelpFormatter,
+                       allow_abbrev=False, epilog=EXIT_CODES, description="""\
+Refine every row of a BOP results CSV. Writes OUT.csv (BOP's columns, unchanged) and beside it
+OUT.report.csv (scene_id, im_id, obj_id, status, chosen, score, image_time_s, moved_mm,
+rotated_deg, message per row); prints moved / kept / not-OK counts.""")
+    p.add_argument("--dataset", required=True, help="BOP dataset root (holding SPLIT/ and models/)")
+    p.add_argument("--results", required=True, help="input BOP results CSV (METHOD_DATASET-SPLIT.csv)")
+    p.add_argument("--out", default=None, help="output BOP CSV, or a folder to write METHOD-scflow2_DATASET-SPLIT.csv into "
+                                               f"(default: {DEFAULT_OUT}/METHOD-scflow2_DATASET-SPLIT.csv)")
+    p.add_argument("--split", default="test", help="the dataset's split folder")
+    p.add_argument("--overlays", help="folder for one before/after overlay PNG per image, each object tagged with its id "
+                                      "and status (default: none)")
+    _refine_args(p)
     p.set_defaults(func=_cmd_refine_bop)
-    bench = sub.add_parser("bench", help="benchmarks").add_subparsers(dest="bench_command", required=True)
-    p = bench.add_parser("render", help="median render time of a 128x128 crop and a 640x480 frame")
-    p.add_argument("--faces", type=int, default=100_000)
-    p.add_argument("--repeats", type=int, default=30)
+
+
+def _add_bench(sub) -> None:
+    bench = sub.add_parser("bench", help="benchmarks", formatter_class=_HelpFormatter).add_subparsers(
+        dest="bench_command", required=True)
+    p = bench.add_parser("render", help="median render time of a 128x128 crop and a 640x480 frame",
+                         formatter_class=_HelpFormatter)
+    p.add_argument("--faces", type=int, default=100_000, help="faces of the benchmark mesh")
+    p.add_argument("--repeats", type=int, default=30, help="renders timed per case")
     p.add_argument("--threads-render", type=int, default=1, help="ray-casting threads")
     p.set_defaults(func=_cmd_bench_render)
-    p = bench.add_parser("refine", help="median end-to-end refine time with its breakdown, and refine_many")
-    p.add_argument("--model")
-    p.add_argument("--repeats", type=int, default=20)
-    p.add_argument("--iterations", type=int, default=8)
+    p = bench.add_parser("refine", help="median end-to-end refine time with its breakdown, and refine_many",
+                         formatter_class=_HelpFormatter)
+    p.add_argument("--model", help="model folder (default: the bundled model)")
+    p.add_argument("--repeats", type=int, default=20, help="refines timed per onnxruntime setting")
+    p.add_argument("--iterations", type=int, default=None, help="refinement iterations (default: the model's "
+                                                                "default_iterations)")
     p.set_defaults(func=_cmd_bench_refine)
     p = bench.add_parser("noise-sweep", add_help=False, help="the paper's noise-level table vs ICP (see --help)")
     p.set_defaults(func=_cmd_bench_noise, passthrough=True)
     p = bench.add_parser("bop", add_help=False, help="evaluate a BOP results file before/after refinement")
     p.set_defaults(func=_cmd_bench_bop, passthrough=True)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="scflow2", description="6D object pose refiner (SCFlow2-Lite).", epilog=EXIT_CODES,
+                                     formatter_class=_HelpFormatter, allow_abbrev=False)
+    parser.add_argument("--version", action="store_true", help="print the version and exit")
+    sub = parser.add_subparsers(dest="command")
+    p = sub.add_parser("demo", help="refine the bundled sample scene; write overlay.png and result.json",
+                       formatter_class=_HelpFormatter, allow_abbrev=False)
+    p.add_argument("--out", default=str(DEFAULT_OUT / "demo"), help="output folder")
+    _model_args(p)
+    p.set_defaults(func=_cmd_demo)
+    _add_refine(sub)
+    _add_refine_bop(sub)
+    _add_bench(sub)
     return parser
 
 
@@ -198,15 +334,21 @@ def main(argv: list[str] | None = None) -> int:
         from . import __version__
 
         print(__version__)
-        return 0
+        return EXIT_OK
     if not hasattr(args, "func"):
         parser.print_help()
-        return 2
+        return EXIT_USAGE
     try:
         return args.func(args, rest) if getattr(args, "passthrough", False) else args.func(args)
-    except Scflow2Error as exc:  # a clear message, not a traceback
+    except CliInputError as exc:  # a clear message, not a traceback
+        print(f"scflow2 {args.command}: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except Scflow2Error as exc:
         print(f"scflow2 {args.command}: {type(exc).__name__}: {exc}", file=sys.stderr)
-        return 1
+        return EXIT_ERROR
+    except OSError as exc:
+        print(f"scflow2 {args.command}: {exc}", file=sys.stderr)
+        return EXIT_ERROR
 
 
 if __name__ == "__main__":

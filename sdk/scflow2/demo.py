@@ -64,22 +64,25 @@ def pose_errors(mesh: PreparedMesh, T: np.ndarray, T_gt: np.ndarray) -> dict[str
             "trans_mm": float(np.linalg.norm(T[:3, 3] - T_gt[:3, 3]) * 1000)}
 
 
-def run_demo(out: Path, model_dir: Path | None = None, seed: int = 0) -> dict:
+def run_demo(out: Path, model_dir: Path | None = None, seed: int = 0, threads: int | None = None,
+             iterations: int | None = None) -> dict:
     """Refine the sample frame with the bundled (or given) model; write overlay.png and
-    result.json into out. Returns the result dict."""
+    result.json into out. threads: onnxruntime intra-op threads (None: its default);
+    iterations: None = the model's default. Returns the result dict."""
     from . import PoseRefiner, default_model_dir
 
     out.mkdir(parents=True, exist_ok=True)
     f = sample_frame(seed)
-    refiner = PoseRefiner.from_onnx(model_dir or default_model_dir())
-    res = refiner.refine(f.rgb, f.depth, f.K, f.mesh, f.T_init)
+    refiner = PoseRefiner.from_onnx(model_dir or default_model_dir(), threads=threads)
+    res = refiner.refine(f.rgb, f.depth, f.K, f.mesh, f.T_init, iterations=iterations)
     before, after = pose_errors(f.mesh, f.T_init, f.T_gt), pose_errors(f.mesh, res.pose, f.T_gt)
     img = draw_overlay(f.rgb, f.K, [(f.mesh, f.T_gt, GT_BGR, "ground truth"),
                                     (f.mesh, f.T_init, BEFORE_BGR, f"before: ADD {before['add_mm']:.1f} mm"),
                                     (f.mesh, res.pose, AFTER_BGR, f"after: ADD {after['add_mm']:.1f} mm")],
                        title=f"scflow2 demo ({res.status.value}, {res.timings_ms['total']:.0f} ms)")
     cv2.imwrite(str(out / "overlay.png"), img)
-    result = {"status": res.status.value, "message": res.message, "score": res.score, "chosen": res.chosen,
+    result = {"status": res.status.value, "message": res.message, "score": res.score,
+              "chosen": getattr(res.chosen, "value", res.chosen), "pose_units": "m",
               "confidence": res.confidence, "before": before, "after": after,
               "initial_pose": f.T_init.tolist(), "refined_pose": res.pose.tolist(), "gt_pose": f.T_gt.tolist(),
               "timings_ms": res.timings_ms, "model": str(model_dir or default_model_dir())}

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 import cv2
 import numpy as np
@@ -12,6 +12,18 @@ from .render import PreparedMesh, render
 BEFORE_BGR = (0, 0, 255)  # red
 AFTER_BGR = (0, 220, 0)  # green
 GT_BGR = (255, 160, 0)  # blue
+NOT_OK_BGR = (0, 165, 255)  # orange: a result whose status is not OK
+
+
+class Layer(NamedTuple):
+    """One silhouette of an overlay: mesh at T_cam_obj (4, 4, metres), its contour's BGR colour,
+    the legend label, and tag: text written beside the silhouette (e.g. "obj 5: ok"), or None."""
+
+    mesh: PreparedMesh
+    T_cam_obj: np.ndarray
+    colour: tuple
+    label: str
+    tag: str | None = None
 
 
 def contour_mask(mesh: PreparedMesh, K: np.ndarray, T_cam_obj: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -19,15 +31,17 @@ def contour_mask(mesh: PreparedMesh, K: np.ndarray, T_cam_obj: np.ndarray, size:
     return render(mesh, K, T_cam_obj, size).mask
 
 
-def draw_overlay(rgb: np.ndarray, K: np.ndarray, layers: Sequence[tuple[PreparedMesh, np.ndarray, tuple, str]],
-                 title: str | None = None, crop_side: int | None = None) -> np.ndarray:
-    """rgb: (H, W, 3) uint8 RGB; layers: (mesh, T_cam_obj, BGR colour, label) -> (H, W, 3) uint8
-    BGR image (for cv2.imwrite) with each silhouette's contour drawn and a legend. crop_side: a
+def draw_overlay(rgb: np.ndarray, K: np.ndarray, layers: Sequence[Layer | tuple], title: str | None = None,
+                 crop_side: int | None = None) -> np.ndarray:
+    """rgb: (H, W, 3) uint8 RGB; layers: Layers or (mesh, T_cam_obj, BGR colour, label[, tag])
+    tuples -> (H, W, 3) uint8 BGR image (for cv2.imwrite) with each silhouette's contour drawn,
+    its tag above the silhouette and a legend of the labels. crop_side: a
     (crop_side, crop_side) image instead, a square around all silhouettes (padded past the
     image border), for objects small in the frame."""
+    layers = [Layer(*layer) for layer in layers]
     img = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
     img = (img * 0.75).astype(np.uint8)
-    masks = [contour_mask(mesh, K, T, rgb.shape[:2]).astype(np.uint8) for mesh, T, _, _ in layers]
+    masks = [contour_mask(layer.mesh, K, layer.T_cam_obj, rgb.shape[:2]).astype(np.uint8) for layer in layers]
     pad, box = 0, None
     if crop_side is not None and np.any(masks):
         ys, xs = np.nonzero(np.any(masks, axis=0))
@@ -36,10 +50,13 @@ def draw_overlay(rgb: np.ndarray, K: np.ndarray, layers: Sequence[tuple[Prepared
         img = cv2.copyMakeBorder(img, pad, pad, pad, pad, cv2.BORDER_CONSTANT)
         box = (int(xs.mean() - r) + pad, int(ys.mean() - r) + pad, int(2 * r))  # x0, y0, side in the padded image
     legend = {}
-    for m, (_, _, colour, label) in zip(masks, layers):
+    for m, layer in zip(masks, layers):
         contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
-        cv2.drawContours(img, [c + pad for c in contours], -1, colour, 2, cv2.LINE_AA)
-        legend[label] = colour
+        cv2.drawContours(img, [c + pad for c in contours], -1, layer.colour, 2, cv2.LINE_AA)
+        legend[layer.label] = layer.colour
+        if layer.tag and m.any():
+            ys, xs = np.nonzero(m)
+            _draw_tag(img, layer.tag, (int(xs.min()) + pad, max(int(ys.min()) + pad - 6, 14)), layer.colour)
     if box is not None:
         x0, y0, side = box
         img = cv2.resize(img[y0:y0 + side, x0:x0 + side], (crop_side, crop_side), interpolation=cv2.INTER_AREA)
@@ -51,3 +68,9 @@ def draw_overlay(rgb: np.ndarray, K: np.ndarray, layers: Sequence[tuple[Prepared
         cv2.putText(img, label, (10, y), cv2.FONT_HERSHEY_SIMPLEX, 0.55, colour, 2, cv2.LINE_AA)
         y += 22
     return img
+
+
+def _draw_tag(img: np.ndarray, text: str, org: tuple[int, int], colour: tuple) -> None:
+    """text at org (x, y of its baseline start, pixels) in colour, on a dark outline for contrast."""
+    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3, cv2.LINE_AA)
+    cv2.putText(img, text, org, cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1, cv2.LINE_AA)
