@@ -15,11 +15,11 @@ import numpy as np
 import pytest
 
 from scflow2.bop import CSV_HEADER, BopEstimate, write_results_csv
-from scflow2.cli import EXIT_NOT_OK, EXIT_OK, EXIT_USAGE, build_parser, refined_name
+from scflow2.cli import EXIT_NOT_OK, EXIT_OK, EXIT_USAGE, build_parser
 from scflow2.cli import main as cli_main
 from scflow2.cli_files import read_camera, read_pose
 from scflow2.demo import sample_frame
-from scflow2.refine_bop import REPORT_HEADER
+from scflow2.refine_bop import REPORT_HEADER, refined_name
 
 IM_ID = 3
 
@@ -196,7 +196,10 @@ MALFORMED = [  # (flag, file content or None = inline value, extra flags, expect
      "appears 2 times"),
     ("--pose", b"\xff\xfe\x00binary", [], "cannot read"),
     ("--pose", None, [], "no such file"),
+    ("--pose", "[[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, -0.5]]", [], "--pose puts the object at Z = -0.5000 m, behind"),
     ("--rgb", None, [], "--rgb: no such file"),
+    ("--depth", cv2.imencode(".png", np.zeros((4, 4, 3), np.uint8))[1].tobytes(), [], "--depth has 3 channels"),
+    ("--depth", cv2.imencode(".png", np.full((4, 4), 1000, np.uint16))[1].tobytes(), [], "--depth is 4x4 but --rgb is 640x480"),
     ("--depth", "not an image", [], "OpenCV cannot decode"),
     ("--mesh", "ply\nnot a mesh", [], "--mesh: mesh file"),
 ]
@@ -218,7 +221,7 @@ def test_malformed_inputs_exit_2_with_a_message(scene, tmp_path, capsys, flag, c
     assert words in err and "Traceback" not in err
 
 
-@pytest.mark.parametrize("case", [0, 7, 17])
+@pytest.mark.parametrize("case", [0, 7, len(MALFORMED) - 1])
 def test_malformed_inputs_exit_2_without_a_traceback_in_a_subprocess(scene, tmp_path, case):
     flag, content, extra, words = MALFORMED[case]
     f, root, s = scene

@@ -16,8 +16,6 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
 from .cli_files import CliInputError
 from .errors import InputError, Scflow2Error
 
@@ -62,59 +60,17 @@ def _cmd_demo(args) -> int:
     return EXIT_OK
 
 
-def _read_image(path: str, flag: str, flags: int):
+def _refine_inputs(args):
+    """The refine command's files -> (rgb, depth metres, Camera, PreparedMesh, PoseInput, mask)."""
     import cv2
 
-    if not Path(path).is_file():
-        raise CliInputError(f"{flag}: no such file {path}.")
-    img = cv2.imread(path, flags)
-    if img is None:
-        raise CliInputError(f"{flag}: OpenCV cannot decode {path}; pass a PNG / JPG (16-bit PNG for depth).")
-    return img
-
-
-def _depth_m(raw: np.ndarray, scale_mm: float, source: str) -> np.ndarray:
-    """raw: (H, W) depth-PNG values; scale_mm: mm per unit -> (H, W) float32 metres, checked."""
-    from .validate import MIN_MEDIAN_DEPTH_M
-
-    if raw.ndim != 2:
-        raise CliInputError(f"--depth has {raw.shape[2]} channels; pass a single-channel depth image (16-bit PNG).")
-    depth = raw.astype(np.float32) * np.float32(scale_mm / 1000.0)
-    valid = depth[depth > 0]
-    median = float(np.median(valid)) if valid.size else 0.0
-    if median > 20.0 or 0 < median < MIN_MEDIAN_DEPTH_M:
-        raise CliInputError(f"--depth: at {scale_mm:g} mm per unit ({source}) the median depth is {median:.3g} m; pass "
-                        "--depth-scale-mm with the millimetres per depth unit (BOP's depth_scale: 1 for a PNG in mm, "
-                        "0.1 for YCB-V and T-LESS) or --camera with the dataset's camera JSON.")
-    return depth
-
-
-def _depth_scale_note(depth: np.ndarray, K: np.ndarray, T: np.ndarray, scale_mm: float) -> str | None:
-    """A note when the depth around the pose's projected origin disagrees with its Z by 3x or more."""
-    z = T[2, 3]
-    u, v = (K @ (T[:3, 3] / z))[:2].round().astype(int)
-    win = depth[max(v - 15, 0):v + 16, max(u - 15, 0):u + 16]
-    vals = win[win > 0]
-    if vals.size < 10:
-        return None
-    ratio = float(np.median(vals)) / z
-    if 1 / 3 < ratio < 3:
-        return None
-    return (f"note: the depth around the object reads {np.median(vals):.2f} m but --pose puts it at Z = {z:.2f} m; "
-            f"if the pose is right, --depth-scale-mm should be about {scale_mm / ratio:.2g} (now {scale_mm:g}).")
-
-
-def _cmd_refine(args) -> int:
-    import cv2
-
-    from . import Status
-    from .cli_files import read_camera, read_pose
-    from .overlay import AFTER_BGR, BEFORE_BGR, draw_overlay
+    from .cli_files import depth_in_metres, read_camera, read_image, read_pose
     from .render import PreparedMesh
 
     if args.old_depth_scale is not None:
-        raise CliInputError("--depth-scale (metres per unit) is replaced by --depth-scale-mm, millimetres per unit as BOP "
-                        f"defines it: --depth-scale {args.old_depth_scale:g} is --depth-scale-mm {args.old_depth_scale * 1000:g}.")
+        raise CliInputError("--depth-scale (metres per unit) is replaced by --depth-scale-mm, millimetres per unit as "
+                            f"BOP defines it: --depth-scale {args.old_depth_scale:g} is --depth-scale-mm "
+                            f"{args.old_depth_scale * 1000:g}.")
     camera = read_camera(args.K, "--K", im_id=args.im_id)
     scale_mm, source = args.depth_scale_mm, "--depth-scale-mm"
     if scale_mm is None:
@@ -122,22 +78,32 @@ def _cmd_refine(args) -> int:
     if scale_mm <= 0:
         raise CliInputError(f"--depth-scale-mm must be positive (mm per depth unit), got {scale_mm:g}.")
     pose = read_pose(args.pose, "--pose", args.pose_units, im_id=args.im_id, obj_id=args.obj_id, index=args.pose_index)
-    rgb = cv2.cvtColor(_read_image(args.rgb, "--rgb", cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
-    depth = _depth_m(_read_image(args.depth, "--depth", cv2.IMREAD_UNCHANGED), scale_mm, source)
-    if depth.shape != rgb.shape[:2]:
-        raise CliInputError(f"--depth is {depth.shape[1]}x{depth.shape[0]} but --rgb is {rgb.shape[1]}x{rgb.shape[0]}; "
-                        "pass a depth image registered to the colour image.")
-    mask = None if args.mask is None else _read_image(args.mask, "--mask", cv2.IMREAD_GRAYSCALE)
-    if mask is not None and mask.shape != rgb.shape[:2]:
-        raise CliInputError(f"--mask is {mask.shape[1]}x{mask.shape[0]} but --rgb is {rgb.shape[1]}x{rgb.shape[0]}.")
+    rgb = cv2.cvtColor(read_image(args.rgb, "--rgb", cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    depth = depth_in_metres(read_image(args.depth, "--depth", cv2.IMREAD_UNCHANGED), scale_mm, source)
+    mask = None if args.mask is None else read_image(args.mask, "--mask", cv2.IMREAD_GRAYSCALE)
+    for flag, img in (("--depth", depth), ("--mask", mask)):
+        if img is not None and img.shape[:2] != rgb.shape[:2]:
+            raise CliInputError(f"{flag} is {img.shape[1]}x{img.shape[0]} but --rgb is {rgb.shape[1]}x{rgb.shape[0]}; "
+                                "pass an image registered to the colour image.")
     try:
         mesh = PreparedMesh(args.mesh, units=args.mesh_units)
     except InputError as exc:
         raise CliInputError(f"--mesh: {str(exc).replace('pass units=' + repr('mm'), 'pass --mesh-units mm')}") from None
+    return rgb, depth, camera, mesh, pose, mask, scale_mm
+
+
+def _cmd_refine(args) -> int:
+    import cv2
+
+    from . import Status
+    from .cli_files import depth_scale_note
+    from .overlay import AFTER_BGR, BEFORE_BGR, draw_overlay
+
+    rgb, depth, camera, mesh, pose, mask, scale_mm = _refine_inputs(args)
     if pose.rotation_deviation > 1e-12:
         print(f"note: --pose rotation deviates from orthonormal by {pose.rotation_deviation:.1e}; projected onto SO(3).",
               file=sys.stderr)
-    note = _depth_scale_note(depth, camera.K, pose.T_cam_obj, scale_mm)
+    note = depth_scale_note(depth, camera.K, pose.T_cam_obj, scale_mm)
     if note:
         print(note, file=sys.stderr)
     res = _model(args).refine(rgb, depth, camera.K, mesh, pose.T_cam_obj, iterations=args.iterations, mask=mask)
@@ -151,7 +117,7 @@ def _cmd_refine(args) -> int:
         "pose_bop_mm": bop_pose, "initial_pose": res.initial_pose.tolist(),
         "input_rotation_deviation": pose.rotation_deviation, "timings_ms": res.timings_ms}, indent=2))
     img = draw_overlay(rgb, camera.K, [(mesh, res.initial_pose, BEFORE_BGR, "before"),
-                                       (mesh, res.pose, AFTER_BGR, "after", f"{res.status.value}")])
+                                       (mesh, res.pose, AFTER_BGR, "after", res.status.value)])
     cv2.imwrite(str(out / "overlay.png"), img)
     print(json.dumps({"status": res.status.value, "pose_units": "m", "pose": res.pose.tolist()}))
     if res.status != Status.OK:
@@ -159,14 +125,8 @@ def _cmd_refine(args) -> int:
     return _exit_status(res.status == Status.OK, args)
 
 
-def refined_name(results: Path) -> str:
-    """BOP's METHOD_DATASET-SPLIT.csv -> METHOD-scflow2_DATASET-SPLIT.csv (the method names the refinement)."""
-    method, sep, rest = results.stem.partition("_")
-    return f"{method}-scflow2{sep}{rest}.csv"
-
-
 def _cmd_refine_bop(args) -> int:
-    from .refine_bop import report_path, run_refine_bop
+    from .refine_bop import refined_name, report_path, run_refine_bop
 
     results = Path(args.results)
     out = DEFAULT_OUT / refined_name(results) if args.out is None else Path(args.out)

@@ -1,4 +1,4 @@
-"""The command line's input files: intrinsics, BOP camera JSON and poses, read into metres.
+"""The command line's input files: intrinsics, BOP camera JSON, poses and images, read into metres.
 
 Convention:
     - A value is a file path or the text itself: inline JSON, or numbers separated by spaces or
@@ -7,7 +7,8 @@ Convention:
       or BOP camera JSON: a dataset's camera.json ({fx, fy, cx, cy, depth_scale, ...}), one
       scene_camera.json entry ({cam_K, depth_scale}) or a whole scene_camera.json
       ({"im_id": entry, ...}, the image picked with `im_id`).
-    - depth_scale_mm: as BOP defines it, millimetres of camera Z per depth-PNG unit.
+    - depth_scale_mm: as BOP defines it, millimetres of camera Z per depth-PNG unit; depth comes
+      back as (H, W) float32 metres, 0 = invalid.
     - A pose comes back as a (4, 4) float64 T_cam_obj (x_cam = R x_obj + t) in metres, from a
       nested 4x4 / 3x4 or 16 / 12 row-major numbers (translation in `units`), or BOP JSON in
       millimetres as BOP writes it: {cam_R_m2c, cam_t_m2c}, one image's list of them, or a
@@ -23,10 +24,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
 from .errors import InputError
-from .validate import check_K, check_pose, rotation_deviation
+from .validate import MIN_MEDIAN_DEPTH_M, check_in_front, check_K, check_pose, rotation_deviation
 
 MM_PER_M = 1000.0
 MAX_POSE_DISTANCE_M = 20.0  # farther than this from the camera: a translation in millimetres
@@ -77,7 +79,7 @@ def load_value(text: str, flag: str) -> Any:
         return [float(v) for v in raw.replace(",", " ").split()]
     except ValueError:
         raise CliInputError(f"{flag}: {where} is neither JSON nor a list of numbers; see `scflow2 refine --help` "
-                              "for the accepted forms.") from None
+                            "for the accepted forms.") from None
 
 
 def _matrix(value: Any, flag: str, what: str) -> np.ndarray:
@@ -129,7 +131,7 @@ def read_camera(text: str, flag: str = "--K", im_id: int | None = None) -> Camer
             K = np.array([fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0])
         else:
             raise CliInputError(f"{flag}: a JSON object needs 'cam_K' (a BOP scene_camera.json entry) or 'fx', 'fy', "
-                                  f"'cx', 'cy' (a BOP camera.json); got keys {sorted(value)[:8]}.")
+                                f"'cx', 'cy' (a BOP camera.json); got keys {sorted(value)[:8]}.")
         if "depth_scale" in value:
             scale = _number(value["depth_scale"], flag, "depth_scale")
             if scale <= 0:
@@ -140,8 +142,6 @@ def read_camera(text: str, flag: str = "--K", im_id: int | None = None) -> Camer
         raise CliInputError(f"{flag}: expected a 3x3 matrix (9 numbers, row-major) or BOP camera JSON, got {K.size} numbers.")
     try:
         return Camera(check_K(K.reshape(3, 3), flag), scale)
-    except CliInputError:
-        raise
     except InputError as exc:
         raise CliInputError(str(exc)) from None
 
@@ -165,14 +165,14 @@ def _pick_object(entries: list, obj_id: int | None, index: int | None, flag: str
     if len(entries) == 1:
         return entries[0]
     raise CliInputError(f"{flag}: this image lists {len(entries)} objects (obj_id {listed}); pick one with --obj-id "
-                          "or --pose-index.")
+                        "or --pose-index.")
 
 
 def _bop_pose(entry: dict, flag: str) -> np.ndarray:
     """entry: {cam_R_m2c: 9 numbers, cam_t_m2c: 3 numbers in mm} -> (4, 4) T_cam_obj, metres."""
     if "cam_R_m2c" not in entry or "cam_t_m2c" not in entry:
         raise CliInputError(f"{flag}: a JSON object needs 'cam_R_m2c' (9 numbers) and 'cam_t_m2c' (3 numbers, mm) as in "
-                              f"BOP's scene_gt.json; got keys {sorted(entry)[:8]}.")
+                            f"BOP's scene_gt.json; got keys {sorted(entry)[:8]}.")
     R, t = _matrix(entry["cam_R_m2c"], flag, "cam_R_m2c"), _matrix(entry["cam_t_m2c"], flag, "cam_t_m2c")
     if R.size != 9 or t.size != 3:
         raise CliInputError(f"{flag}: cam_R_m2c needs 9 numbers (row-major) and cam_t_m2c 3 (mm), got {R.size} and {t.size}.")
@@ -197,16 +197,18 @@ def read_pose(text: str, flag: str = "--pose", units: str = "m", im_id: int | No
         flat = _matrix(value, flag, "the pose")
         if flat.size not in (16, 12):
             raise CliInputError(f"{flag}: expected a 4x4 or 3x4 [R | t] matrix (16 or 12 numbers, row-major) or a BOP "
-                                  f"pose {{cam_R_m2c, cam_t_m2c}}, got {flat.size} numbers.")
+                                f"pose {{cam_R_m2c, cam_t_m2c}}, got {flat.size} numbers.")
         T = np.eye(4)
         T[: flat.size // 4] = flat.reshape(-1, 4)
         if units == "mm":
             T[:3, 3] /= MM_PER_M
     _check_distance(T, units, flag)
     try:
-        return PoseInput(check_pose(T, flag), rotation_deviation(T))
+        T_checked = check_pose(T, flag)
+        check_in_front(T_checked, flag)
     except InputError as exc:
         raise CliInputError(str(exc)) from None
+    return PoseInput(T_checked, rotation_deviation(T))
 
 
 def _check_distance(T: np.ndarray, units: str, flag: str) -> None:
@@ -215,7 +217,46 @@ def _check_distance(T: np.ndarray, units: str, flag: str) -> None:
     dist = float(np.linalg.norm(t)) if np.all(np.isfinite(t)) else 0.0
     if units == "m" and dist > MAX_POSE_DISTANCE_M:
         raise CliInputError(f"{flag}: the translation {np.round(t, 3).tolist()} puts the object {dist:.0f} m from the "
-                              "camera; it looks like millimetres: pass --pose-units mm.")
+                            "camera; it looks like millimetres: pass --pose-units mm.")
     if units == "mm" and 0 < dist < MIN_POSE_DISTANCE_M:
         raise CliInputError(f"{flag}: read as millimetres, the translation puts the object {dist * MM_PER_M:.2f} mm from the "
-                              "camera; it looks like metres: pass --pose-units m (BOP's cam_t_m2c is always mm).")
+                            "camera; it looks like metres: pass --pose-units m (BOP's cam_t_m2c is always mm).")
+
+
+def read_image(path: str, flag: str, flags: int):
+    """path: an image file; flag: the flag that named it; flags: cv2.imread flags -> the array."""
+    if not Path(path).is_file():
+        raise CliInputError(f"{flag}: no such file {path}.")
+    img = cv2.imread(path, flags)
+    if img is None:
+        raise CliInputError(f"{flag}: OpenCV cannot decode {path}; pass a PNG / JPG (16-bit PNG for depth).")
+    return img
+
+
+def depth_in_metres(raw: np.ndarray, scale_mm: float, source: str) -> np.ndarray:
+    """raw: (H, W) depth-PNG values; scale_mm: mm per unit -> (H, W) float32 metres, checked."""
+    if raw.ndim != 2:
+        raise CliInputError(f"--depth has {raw.shape[2]} channels; pass a single-channel depth image (16-bit PNG).")
+    depth = raw.astype(np.float32) * np.float32(scale_mm / 1000.0)
+    valid = depth[depth > 0]
+    median = float(np.median(valid)) if valid.size else 0.0
+    if median > 20.0 or 0 < median < MIN_MEDIAN_DEPTH_M:
+        raise CliInputError(f"--depth: at {scale_mm:g} mm per unit ({source}) the median depth is {median:.3g} m; pass "
+                            "--depth-scale-mm with the millimetres per depth unit (BOP's depth_scale: 1 for a PNG in mm, "
+                            "0.1 for YCB-V and T-LESS) or --camera with the dataset's camera JSON.")
+    return depth
+
+
+def depth_scale_note(depth: np.ndarray, K: np.ndarray, T: np.ndarray, scale_mm: float) -> str | None:
+    """A note when the depth around the pose's projected origin disagrees with its Z by 3x or more."""
+    z = T[2, 3]
+    u, v = (K @ (T[:3, 3] / z))[:2].round().astype(int)
+    win = depth[max(v - 15, 0):v + 16, max(u - 15, 0):u + 16]
+    vals = win[win > 0]
+    if vals.size < 10:
+        return None
+    ratio = float(np.median(vals)) / z
+    if 1 / 3 < ratio < 3:
+        return None
+    return (f"note: the depth around the object reads {np.median(vals):.2f} m but --pose puts it at Z = {z:.2f} m; "
+            f"if the pose is right, --depth-scale-mm should be about {scale_mm / ratio:.2g} (now {scale_mm:g}).")

@@ -13,11 +13,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from . import PoseRefiner, Status
 from .bop import BopDataset, BopEstimate, read_results_csv, write_results_csv
 from .errors import Scflow2Error
 from .geometry.se3 import nearest_rotation, rotation_angle_deg
 from .overlay import AFTER_BGR, BEFORE_BGR, NOT_OK_BGR, Layer, draw_overlay
-from . import PoseRefiner, Status
 from .render import PreparedMesh
 
 ERROR_STATUS = "error"  # the report's status of a row whose whole image failed (input pose kept)
@@ -89,6 +89,12 @@ def write_report_csv(path: Path, reports: list[RowReport]) -> None:
         for r in reports:
             writer.writerow([r.scene_id, r.im_id, r.obj_id, r.status, r.chosen, f"{r.score:.4f}", f"{r.image_time_s:.3f}",
                              f"{r.moved_mm:.3f}", f"{r.rotated_deg:.3f}", r.message])
+
+
+def refined_name(results: Path) -> str:
+    """BOP's METHOD_DATASET-SPLIT.csv -> METHOD-scflow2_DATASET-SPLIT.csv (the method names the refinement)."""
+    method, sep, rest = results.stem.partition("_")
+    return f"{method}-scflow2{sep}{rest}.csv"
 
 
 def progress(done: int, total: int, what: str, t0: float) -> None:
