@@ -3,7 +3,7 @@ that made the pose worse, on the noise sweep's frames (network only: no selectio
 Prints the AUC and, per candidate threshold, how often a guard would fire and what it would catch;
 used to set a model's divergence-guard threshold. --write T stores T (with the study's figures at
 T) in the model's manifest.json as calibration.guard_min_confidence, which PoseRefiner uses when
-RefinerConfig.guard_min_confidence is None (the default).
+GuardConfig.min_confidence is None (the default).
 
     python benchmarks/confidence_study.py MODEL_DIR [N] [--write T]
 """
@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from scflow2 import PoseRefiner, RefinerConfig
+from scflow2 import GuardConfig, PoseRefiner, RefinerConfig
 from scflow2_training.bench.frames import initial_poses, make_frames, zoo_sources
 from scflow2_training.bench.protocol import DEGRADED_MARGIN
 from scflow2_training.bench.sweep import evaluate_pose
@@ -34,7 +34,7 @@ def auc(score: np.ndarray, pos: np.ndarray) -> float:
 
 def main(model: str, n: int = 40, write: float | None = None) -> None:
     frames = make_frames(zoo_sources(registry_cache=Path("cache/meshes")), n, seed=0, progress=False)
-    net = PoseRefiner.from_onnx(model, config=RefinerConfig(select_by_score=False, guard=False, guard_min_confidence=0.0))
+    net = PoseRefiner.from_onnx(model, config=RefinerConfig(select_by_score=False, guard=GuardConfig(enabled=False, min_confidence=0.0)))
     conf, worse, good, level = [], [], [], []
     for L in LEVELS:
         for f, T0 in zip(frames, initial_poses(frames, L, 0)):

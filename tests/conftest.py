@@ -76,11 +76,13 @@ def torch_batch(refiner, rgb, depth, K, mesh: PreparedMesh, T0: np.ndarray) -> t
     import torch
 
     from scflow2.geometry import make_pose
+    from scflow2.refine.context import Frame, make_crop
 
     mesh_c, c = mesh.centred
     C = make_pose(np.eye(3), c)
     T0 = T0 @ C
-    p = refiner._prepare(rgb, depth, K, mesh_c, T0)
+    m = refiner.manifest
+    p = make_crop(Frame(rgb, depth, K), mesh_c, T0, refiner.config.rho, m.crop_size, m.stride)
     t = lambda a: torch.from_numpy(np.asarray(a, np.float32))[None]  # noqa: E731
     return {"real_rgb": t(p.inputs.real_rgb), "real_xyz": t(p.inputs.real_xyz), "ren_rgb": t(p.inputs.ren_rgb),
             "ren_xyz": t(p.inputs.ren_xyz), "grid_xyz_obj": t(p.grid_xyz), "grid_mask": t(p.grid_mask),

@@ -165,27 +165,27 @@ def test_manifest_names_mismatch(exported, tmp_path):
 
 
 def test_confidence_guard(exported, frame):
-    """The network's confidence (mean GN weight) is reported; below guard_min_confidence the
+    """The network's confidence (mean GN weight) is reported; below GuardConfig.min_confidence the
     result is DIVERGED and keeps the initial pose."""
-    from scflow2 import RefinerConfig, Status
+    from scflow2 import GuardConfig, RefinerConfig, Status
 
     _, folder = exported
     rgb, depth, K, pm, T = frame
     T0 = perturb_pose(T, 5.0, 0.005, np.random.default_rng(3))
     res = PoseRefiner.from_onnx(folder).refine(rgb, depth, K, pm, T0)
     assert res.confidence is not None and 0.0 < res.confidence < 1.0
-    cfg = RefinerConfig(guard_min_confidence=min(res.confidence + 0.01, 0.999), select_by_score=False)
+    cfg = RefinerConfig(guard=GuardConfig(min_confidence=min(res.confidence + 0.01, 0.999)), select_by_score=False)
     low = PoseRefiner.from_onnx(folder, config=cfg).refine(rgb, depth, K, pm, T0)
     assert low.status is Status.DIVERGED and "confidence" in low.message
     np.testing.assert_array_equal(low.pose, T0)
-    off = PoseRefiner.from_onnx(folder, config=RefinerConfig(guard=False, guard_min_confidence=0.999, select_by_score=False))
+    off = PoseRefiner.from_onnx(folder, config=RefinerConfig(guard=GuardConfig(enabled=False, min_confidence=0.999), select_by_score=False))
     assert off.refine(rgb, depth, K, pm, T0).status is Status.OK
 
 
 def test_guard_threshold_comes_from_the_manifest_unless_configured(exported, frame, tmp_path):
     """calibration.guard_min_confidence in manifest.json is the model's threshold (none: no
-    confidence check); RefinerConfig.guard_min_confidence overrides it; a bad value fails at load."""
-    from scflow2 import RefinerConfig, Status
+    confidence check); GuardConfig.min_confidence overrides it; a bad value fails at load."""
+    from scflow2 import GuardConfig, RefinerConfig, Status
 
     _, folder = exported
     assert PoseRefiner.from_onnx(folder).min_confidence == 0.0  # exported without a calibration
@@ -200,7 +200,7 @@ def test_guard_threshold_comes_from_the_manifest_unless_configured(exported, fra
     ref = PoseRefiner.from_onnx(dst, config=RefinerConfig(select_by_score=False))
     assert ref.min_confidence == pytest.approx(min(conf + 0.01, 0.999))
     assert ref.refine(rgb, depth, K, pm, T0).status is Status.DIVERGED
-    over = PoseRefiner.from_onnx(dst, config=RefinerConfig(select_by_score=False, guard_min_confidence=0.0))
+    over = PoseRefiner.from_onnx(dst, config=RefinerConfig(select_by_score=False, guard=GuardConfig(min_confidence=0.0)))
     assert over.min_confidence == 0.0 and over.refine(rgb, depth, K, pm, T0).status is Status.OK
     for bad in (1.5, -0.1, "high"):
         man["calibration"] = {"guard_min_confidence": bad}

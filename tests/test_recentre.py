@@ -56,7 +56,7 @@ def test_refine_with_a_mask_recovers_a_pose_a_diameter_off(refiner, frame, gt_ma
     err = lambda r: np.linalg.norm(r.pose[:3, 3] - frame.T_gt[:3, 3])  # noqa: E731
     assert res.recentred and not plain.recentred and res.status is Status.OK
     np.testing.assert_array_equal(res.initial_pose, T)
-    assert not np.allclose(res.poses[0], T) and "mask_ms" in res.timings_ms
+    assert not np.allclose(res.poses[0], T) and "mask_recentre" in res.timings_ms
     assert err(res) < 0.002 and err(res) < err(plain)
     near = refiner.refine(frame.rgb, frame.depth, frame.K, frame.mesh, frame.T_init, mask=gt_mask.astype(np.uint8) * 255)
     base = refiner.refine(frame.rgb, frame.depth, frame.K, frame.mesh, frame.T_init)

@@ -1,11 +1,11 @@
-"""Re-locating a lost pose on the depth edges (refine/relocate.py, PoseRefiner._relocate)."""
+"""Re-locating a lost pose on the depth edges (refine/relocate.py, the relocate stage)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from scflow2 import InputError, PoseRefiner, RefinerConfig, Status
+from scflow2 import InputError, PoseRefiner, RefinerConfig, Source, Status
 from scflow2.refine.relocate import depth_edges, relocation_masks
 from scflow2.render import render
 
@@ -48,62 +48,39 @@ def test_the_best_placement_lies_on_the_object(frame):
 def test_refine_relocates_a_lost_pose_and_leaves_a_good_one_alone(refiner, frame):
     """The far pose: without the re-location the refiner returns a pose > 0.2 m off; with it
     (the default) chosen is "relocated", status OK, within 2 mm, and its poses start at the
-    re-located start. A pose the pipeline solves is not re-located (no relocate_ms)."""
+    re-located start. A pose the pipeline solves is not re-located (no relocate timing)."""
     T = far_pose(frame)
     off = PoseRefiner(refiner.folder, refiner.graphs, refiner.manifest, RefinerConfig(relocate_below=0.0))
     err = lambda r: np.linalg.norm(r.pose[:3, 3] - frame.T_gt[:3, 3])  # noqa: E731
     plain, res = off.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T), refiner.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T)
     assert err(plain) > 0.2 and plain.score < refiner.config.relocate_below
-    assert res.chosen == "relocated" and res.status is Status.OK and not res.message and err(res) < 0.002
-    assert res.score >= refiner.config.relocate_accept_min and res.timings_ms["relocate_ms"] > 0
+    assert res.chosen is Source.RELOCATED and res.status is Status.OK and not res.message and err(res) < 0.002
+    assert res.score >= refiner.config.selection.risky_floor and res.timings_ms["relocate"] > 0
     np.testing.assert_array_equal(res.initial_pose, T)
     assert np.linalg.norm(res.poses[0][:3, 3] - T[:3, 3]) > 0.1  # the trajectory from the re-located start
     good = refiner.refine(frame.rgb, frame.depth, frame.K, frame.mesh, frame.T_init)
-    assert good.chosen != "relocated" and "relocate_ms" not in good.timings_ms
+    assert good.chosen is not Source.RELOCATED and "relocate" not in good.timings_ms
 
 
-def test_a_relocation_that_finds_nothing_better_keeps_the_pose(refiner, frame, monkeypatch):
-    """Placements that lead nowhere (all on a patch of background far from the object): the
-    pick stands as the pipeline without re-location returned it, its relocate_ms reported."""
-    from scflow2.refine import refiner as refiner_mod
+def test_a_relocation_that_finds_nothing_better_keeps_the_pose(frame):
+    """Made to run on a pose the stages before it solve (relocate_below 1): the re-location runs
+    (its time reported), finds the object where it already is, nothing clearly better, and the pose
+    stands as the stages before it returned it."""
+    from scflow2 import default_model_dir
 
-    T = far_pose(frame)
-    off = PoseRefiner(refiner.folder, refiner.graphs, refiner.manifest, RefinerConfig(relocate_below=0.0))
-    plain = off.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T)
-    corner = np.zeros(frame.depth.shape, bool)
-    corner[:20, :20] = True
-    monkeypatch.setattr(refiner_mod, "relocation_masks", lambda *a, **k: [(1.0, corner)])
-    res = refiner.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T)
-    assert res.chosen == plain.chosen and res.timings_ms["relocate_ms"] > 0
+    on = PoseRefiner.from_onnx(default_model_dir(), config=RefinerConfig(relocate_below=1.0))
+    off = PoseRefiner(on.folder, on.graphs, on.manifest, RefinerConfig(relocate_below=0.0))
+    plain, res = (r.refine(frame.rgb, frame.depth, frame.K, frame.mesh, frame.T_init) for r in (off, on))
+    assert res.timings_ms["relocate"] > 0 and res.chosen is plain.chosen is not Source.RELOCATED
     np.testing.assert_allclose(res.pose, plain.pose, atol=1e-9)
 
 
 def test_a_mask_takes_precedence_over_the_relocation(refiner, frame):
     gt = render(frame.mesh, frame.K, frame.T_gt, frame.depth.shape).mask
     res = refiner.refine(frame.rgb, frame.depth, frame.K, frame.mesh, far_pose(frame), mask=gt)
-    assert res.recentred and res.chosen != "relocated" and "relocate_ms" not in res.timings_ms
+    assert res.recentred and res.chosen is not Source.RELOCATED and "relocate" not in res.timings_ms
 
 
-@pytest.mark.parametrize("kw, match", [({"relocate_below": 1.5}, "relocate_below"), ({"relocate_starts": 0}, "relocate_starts"),
-                                       ({"relocate_starts": 2.0}, "relocate_starts"),
-                                       ({"relocate_accept_min": -0.1}, "relocate_accept_min")])
-def test_relocate_settings_are_validated(kw, match):
-    with pytest.raises(InputError, match=match):
-        RefinerConfig(**kw)
-
-
-def test_relocate_rescue_runs_the_multi_start_rescue_in_the_relocated_pipelines(refiner, frame, monkeypatch):
-    """relocate_rescue False (the default): the rescue runs in the first pipeline only; True: in
-    the re-location's pipeline as well (its cost x ~6, the same recall on the tuning frames)."""
-    T = far_pose(frame)
-    for flag, expect in ((False, 1), (True, 2)):
-        ref = PoseRefiner(refiner.folder, refiner.graphs, refiner.manifest, RefinerConfig(relocate_rescue=flag))
-        calls, real = [], ref._hypotheses
-
-        def spy(*a, real=real, calls=calls, **k):
-            calls.append(1)
-            return real(*a, **k)
-
-        monkeypatch.setattr(ref, "_hypotheses", spy)
-        res = ref.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T)
-        assert res.chosen == "relocated" and len(calls) == expect
+def test_relocate_settings_are_validated():
+    with pytest.raises(InputError, match="relocate_below"):
+        RefinerConfig(relocate_below=1.5)

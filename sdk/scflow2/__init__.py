@@ -7,10 +7,9 @@ coordinates; rgb (H, W, 3) uint8 RGB; depth (H, W) float32 metres, 0 = invalid.
 
 from .errors import InputError, ModelLoadError, Scflow2Error
 from .render import Appearance, Light, PreparedMesh
-from .refine.hypotheses import HypothesisConfig
-from .refine.polish import PolishConfig
-from .refine.refiner import PoseRefiner, RefinerConfig, RefineResult, Status
-from .refine.register import RegisterConfig
+from .refine.candidate import Source, Status
+from .refine.config import GuardConfig, RefinerConfig, SelectionRule
+from .refine.refiner import PoseRefiner, RefineResult
 
 __version__ = "0.1.0"
 
@@ -23,4 +22,5 @@ def default_model_dir():
 
 
 __all__ = ["InputError", "ModelLoadError", "Scflow2Error", "Appearance", "Light", "PreparedMesh", "PoseRefiner",
-           "HypothesisConfig", "PolishConfig", "RefinerConfig", "RegisterConfig", "RefineResult", "Status", "default_model_dir", "__version__"]
+           "GuardConfig", "RefinerConfig", "SelectionRule", "RefineResult", "Source", "Status", "default_model_dir",
+           "__version__"]

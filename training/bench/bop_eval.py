@@ -79,10 +79,9 @@ def depth_floor(ds: BopDataset, images: Sequence[tuple[int, int]], models: BopMo
     Real datasets' GT and depth disagree by a few mm (calibration, depth registration); no
     depth-based refiner can be scored closer than this. -> {(scene, im, obj): [ADD m per GT
     target of that object, in evaluate_bop's order]}."""
-    from scflow2 import PoseRefiner, RefinerConfig, default_model_dir
-    from scflow2.refine.register import RegisterConfig
+    from scflow2 import PoseRefiner, RefinerConfig, SelectionRule, default_model_dir
 
-    cfg = RefinerConfig(iterations=0, register=RegisterConfig(enabled=False), select_margin=0.0, min_score=0.0)
+    cfg = RefinerConfig(iterations=0, register_below=0.0, selection=SelectionRule(margin=0.0, floor=0.0))
     ref = PoseRefiner.from_onnx(model_dir if model_dir is not None else default_model_dir(), config=cfg)
     out: dict[tuple, list[float]] = defaultdict(list)
     for scene, im in sorted(set(images)):

@@ -18,7 +18,7 @@ from typing import Callable, Sequence, Union
 import cv2
 import numpy as np
 
-from scflow2 import HypothesisConfig, RefinerConfig, RegisterConfig
+from scflow2 import RefinerConfig
 from scflow2.geometry.se3 import rotation_angle_deg, se3_act
 from scflow2.render import render
 
@@ -204,12 +204,11 @@ def build_methods(names: Sequence[str], model_dir: str | Path | None = None, ite
         elif n == "network":
             out[n] = Scflow2Method(model_dir, iterations, config=RefinerConfig(select_by_score=False))
         elif n == "polish":  # depth polish of the initial pose only (no network, no NN-ICP rescue, no turn check)
-            out[n] = Scflow2Method(model_dir, iterations=0, config=RefinerConfig(register=RegisterConfig(enabled=False),
-                                                                            hypotheses=HypothesisConfig(turn_deg=0.0)))
+            out[n] = Scflow2Method(model_dir, iterations=0, config=RefinerConfig(register_below=0.0, turn_below=0.0))
         elif n == "polish+register":  # the refiner's classical stages alone: polish, the NN-ICP rescue, the turn check
             out[n] = Scflow2Method(model_dir, iterations=0)
         elif n == "scflow2-no-rescue":  # the default pipeline without the multi-start rescue and the turn check (hypotheses.py)
-            out[n] = Scflow2Method(model_dir, iterations, config=RefinerConfig(hypotheses=HypothesisConfig(enabled=False)))
+            out[n] = Scflow2Method(model_dir, iterations, config=RefinerConfig(multistart_below=0.0))
         elif n == "scflow2+mask":  # the default pipeline given the frame's ground-truth visible mask (refine(mask=))
             out[n] = Scflow2Method(model_dir, iterations, use_mask=True)
         elif n == "scflow2-2pass":  # two network passes (re-crop, re-render), then the depth stages

@@ -75,14 +75,8 @@ class PolishStatus(str, Enum):
 
 @dataclass(frozen=True)
 class PolishConfig:
-    """Depth polish settings (module docstring). Defaults chosen by the measurements of
-    `python tests/test_polish_score.py variants` (1 mm noise, crop 128, 3 shapes):
-    steps 8 with early stop (3 deg / 3 mm starts converge in ~4 steps, 10 deg / 10 mm in
-    5-8; the step cap only costs time when still moving); render_stride 2 (stride 1: ~0.02 mm
-    better ADD at 2.5x the time); max_renders 2 (never re-rendering: worse tails from
-    10 deg / 10 mm; more renders: no gain); gates 30 mm shrinking x0.8 (the earlier 20 mm
-    x0.5 gave a 2-5x higher 90th-percentile ADD from 10 deg / 10 mm); Tukey ~ Huber; search_px 0
-    (a 3 x 3 window search converged 2-3x slower).
+    """Depth polish settings (module docstring; the evidence for the defaults is in
+    benchmarks/DECISIONS.md, from `python -m scflow2_training.bench.polish variants`).
 
     steps: Gauss-Newton steps (<= MAX_STEPS); kernel: "tukey" | "huber"; gates and
     noise_floor in metres; min_inliers, min_inlier_frac: fewer associated inliers than this
@@ -178,7 +172,7 @@ def _render_model(mesh: PreparedMesh, K_crop: np.ndarray, T: np.ndarray, shape: 
     return _Model(T.copy(), pts, J, np.einsum("ij,ij->i", nrm, pts), keep.ravel())
 
 
-def _moved(mesh: PreparedMesh, K: np.ndarray, T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
+def box_motion(mesh: PreparedMesh, K: np.ndarray, T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
     """Max bounding-box corner displacement between two poses: (metres, pixels)."""
     a, b = se3_act(T_a, mesh.bbox_corners), se3_act(T_b, mesh.bbox_corners)
     d_m = float(np.linalg.norm(a - b, axis=1).max())
@@ -256,7 +250,7 @@ def _median(x: np.ndarray) -> float:
     return float(np.partition(x, k)[k])
 
 
-def _weights(r: np.ndarray, cfg: PolishConfig) -> np.ndarray:
+def robust_weights(r: np.ndarray, cfg: PolishConfig) -> np.ndarray:
     sigma = max(cfg.noise_floor_m, 1.4826 * _median(np.abs(r - _median(r))))
     if cfg.kernel == "tukey":
         c = _TUKEY_C * sigma
@@ -270,7 +264,7 @@ def _weights(r: np.ndarray, cfg: PolishConfig) -> np.ndarray:
 def _stats(r: np.ndarray, n_model: int, cfg: PolishConfig) -> tuple[float, float]:
     if len(r) == 0 or n_model == 0:
         return 0.0, float("inf")
-    wt = _weights(r, cfg)
+    wt = robust_weights(r, cfg)
     inl = wt > 0
     if not inl.any():
         return 0.0, float("inf")
@@ -389,7 +383,7 @@ def polish_pose(
     frac0 = 0.0
     for k in range(int(cfg.steps)):
         if k > 0 and renders < cfg.max_renders:
-            d_m, d_px = _moved(mesh, K, model.T, T)
+            d_m, d_px = box_motion(mesh, K, model.T, T)
             if d_px > cfg.rerender_px or d_m > cfg.rerender_m:
                 model = _render_model(mesh, K, T, (h, w), cfg)
                 renders += 1
@@ -400,7 +394,7 @@ def polish_pose(
         if len(idx) < cfg.min_inliers:
             return PolishResult(T0, steps_run, 0.0, float("inf"), renders, PolishStatus.DEGENERATE)
         r, J = _residuals(model, idx, y)
-        wt = _weights(r, cfg)
+        wt = robust_weights(r, cfg)
         inl = wt > 0
         if inl.sum() < cfg.min_inliers:
             return PolishResult(T0, steps_run, 0.0, float("inf"), renders, PolishStatus.DEGENERATE)
@@ -420,7 +414,7 @@ def polish_pose(
     gate = max(cfg.gate_min_m, gate0 * cfg.gate_shrink**steps_run)
     idx, y = _associate(model, T, K, obs, gate, cfg.search_px)
     frac, rms = _stats(_residuals(model, idx, y)[0], len(model.pts_obj), cfg)
-    moved_m, _ = _moved(mesh, K, T0, T)
+    moved_m, _ = box_motion(mesh, K, T0, T)
     if moved_m > max(cfg.max_motion_m, cfg.max_motion_frac * mesh.diameter) or frac < cfg.min_inlier_keep * frac0:
         return PolishResult(T0, steps_run, frac, rms, renders, PolishStatus.DIVERGED, weak_dofs)
     return PolishResult(T, steps_run, frac, rms, renders, PolishStatus.OK, weak_dofs)

@@ -3,7 +3,7 @@
 Why: an initial pose whose translation is about a diameter off (a small object, an estimator's
 depth error) gives a crop and a render in which the object's own pixels are few or none; the
 network, the depth polish and the rescue then all start from a place the depth cannot pull back
-from (`benchmarks/hypotheses.md`, session 13: 7 of the 10 tuning misses that no symmetry
+from (`benchmarks/hypotheses.md`: 7 of the 10 tuning misses that no symmetry
 explains, mended with the ground truth's visible mask). A mask of the object's visible pixels says
 where it is: move the pose so that its silhouette's centroid lands on the mask's centroid and its
 median rendered depth on the median observed depth inside the mask; the rotation is kept.
@@ -17,6 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..render import PreparedMesh, RenderResult, render_strided
+from .context import croppable
 
 MASK_STRIDE = 4  # the silhouette is rendered on every 4th pixel (160 x 120 rays for 640 x 480)
 
@@ -27,7 +28,7 @@ def mask_coverage(mesh: PreparedMesh, K: np.ndarray, T_cam_obj: np.ndarray, mask
     T_cam_obj covers, on every stride-th pixel (1 where the mask has no pixel at that stride).
     Not the IoU: an occluded object's visible mask lies inside its silhouette at the right pose
     (coverage ~1) but fills only part of it (a low IoU); triggering on the IoU re-centred such
-    poses and cost the small-noise sweep (benchmarks/hypotheses.md, session 13). ren: the
+    poses and cost the small-noise sweep (benchmarks/hypotheses.md). ren: the
     render_strided(mesh, K, T_cam_obj, mask.shape, stride) of the caller, if it has one."""
     ren = ren if ren is not None else render_strided(mesh, K, T_cam_obj, mask.shape, stride)
     ms = mask[::stride, ::stride]
@@ -63,3 +64,17 @@ def recentre_on_mask(mesh: PreparedMesh, K: np.ndarray, T_cam_obj: np.ndarray, d
     out = T.copy()
     out[:3, 3] = z * (np.linalg.inv(K) @ np.array([u, v, 1.0]))
     return out
+
+
+def recentred_start(mesh: PreparedMesh, K: np.ndarray, depth: np.ndarray, T_cam_obj: np.ndarray, mask: np.ndarray | None,
+                    config, crop_size: int) -> np.ndarray | None:
+    """The start of the refine stages given a mask: T_cam_obj re-centred on it when its silhouette
+    covers less than config.mask_recentre_below of it (and the re-centred pose can be cropped),
+    else None (start from T_cam_obj itself)."""
+    if mask is None or not config.mask_recentre_below:
+        return None
+    ren = render_strided(mesh, K, T_cam_obj, mask.shape, MASK_STRIDE)
+    if mask_coverage(mesh, K, T_cam_obj, mask, ren=ren) >= config.mask_recentre_below:
+        return None
+    Q = recentre_on_mask(mesh, K, T_cam_obj, depth, mask, ren=ren)
+    return Q if croppable(mesh, K, Q, config.rho, crop_size) else None

@@ -16,7 +16,7 @@ Method (T is T_cam_obj, metres):
     `steps_per_distance` steps: x = T X_obj, nearest scene point x_obs (exact, FLANN's
     single k-d tree: repeatable),
     pairs closer than d kept; residual r = n . (x - x_obs) (model normals); Tukey weights
-    (polish._weights, scale >= noise_floor_m); one point_to_plane_step (pivot the box centre,
+    (polish.robust_weights, scale >= noise_floor_m); one point_to_plane_step (pivot the box centre,
     trust region d); next distance when the step moves less than `min_step_m`.
 Guards (input pose returned, flagged): fewer than `min_points` model or scene points or pairs,
 a non-finite solve, or a total motion above `max_motion_frac` x diameter. Bounded time:
@@ -33,30 +33,16 @@ import numpy as np
 from ..errors import InputError
 from ..geometry.camera import backproject
 from ..render import PreparedMesh, RenderResult, render_strided
-from .polish import PolishConfig, PolishResult, PolishStatus, _moved, _weights, point_to_plane_step
+from .polish import PolishConfig, PolishResult, PolishStatus, box_motion, robust_weights, point_to_plane_step
 
 
 @dataclass(frozen=True)
 class RegisterConfig:
-    """Registration rescue settings (module docstring). enabled: run it at all; rescue_below:
-    the refiner runs it only when the best candidate's pose_score is below this; accept_min:
-    the registered pose becomes a candidate only if it scores at least this.
-
-    Defaults measured on the noise sweep's frames (40 per level, step-8048 model, BOP AR x 100,
-    `python benchmarks/refiner_variants.py`): without the rescue L30 69.4, L50 28.0; with
-    rescue_below 0.6 and distances 30/10/5 mm L30 81.9, L40 53.5, L50 39.1 (L10 unchanged at
-    99.2: the rescue rarely runs there); 0.7 and 20/10/5 mm: 79.6 / 53.3 / 39.6; capping the
-    motion at 0.25 d instead of 0.5 d lost most of the gain (69.7 at L30)."""
+    """Registration settings (module docstring). enabled: False returns the start pose
+    (DISABLED). The refiner runs it when the best candidate scores below
+    RefinerConfig.register_below (benchmarks/DECISIONS.md)."""
 
     enabled: bool = True
-    rescue_below: float = 0.6
-    # the rescue runs because no candidate reached rescue_below; its result must reach it too.
-    # Step-37500 model, tuning seeds 0 / 3 (`benchmarks/refiner_variants.py`, 64 per level): every
-    # registered pick that ended within 0.1 d MSSD scored >= 0.70 (30 of 50), every one that made
-    # the pose worse 0.31-0.49 (4). 0 -> 0.6: degraded seed 0 L50 3.1 -> 1.6 %, seed 3 L40 3.1 ->
-    # 1.6 %; AR seed 0 L40 / L50 83.1 / 69.1 -> 82.3 / 67.9, seed 3 L30 / L40 / L50 88.3 / 76.1 /
-    # 68.0 -> 88.6 / 76.2 / 69.9, L10-L20 equal; paper jitter ADD < 0.1 d 92.2 / 81.2 -> 93.8 / 81.2 %
-    accept_min: float = 0.6
     distances_m: tuple[float, ...] = (0.03, 0.01, 0.005)
     steps_per_distance: int = 8
     max_model_points: int = 1500
@@ -75,10 +61,6 @@ class RegisterConfig:
             raise InputError(f"RegisterConfig.distances_m must be positive metres, got {self.distances_m!r}.")
         if not 1 <= int(self.steps_per_distance) <= 30 or int(self.render_stride) < 1 or int(self.scene_stride) < 1:
             raise InputError("RegisterConfig: steps_per_distance in [1, 30], render_stride >= 1 and scene_stride >= 1 are required.")
-        if not 0.0 <= self.rescue_below <= 1.0:
-            raise InputError(f"RegisterConfig.rescue_below must be in [0, 1], got {self.rescue_below}.")
-        if not 0.0 <= self.accept_min <= 1.0:
-            raise InputError(f"RegisterConfig.accept_min must be a score in [0, 1], got {self.accept_min}.")
 
 
 def _scene_points(depth: np.ndarray, K: np.ndarray, mask: np.ndarray, T: np.ndarray, diameter: float,
@@ -152,7 +134,7 @@ def register_pose(
             n = nrm_obj[near] @ T[:3, :3].T
             xm, xo = x[near], scene[idx[near, 0]].astype(np.float64)
             r = np.einsum("ij,ij->i", n, xm - xo)
-            wt = _weights(r, pol)
+            wt = robust_weights(r, pol)
             inl = wt > 0
             if inl.sum() < cfg.min_points:
                 return fail(PolishStatus.DEGENERATE, steps)
@@ -163,7 +145,7 @@ def register_pose(
             steps += 1
             if size < cfg.min_step_m:
                 break
-    moved, _ = _moved(mesh, K, T0, T)
+    moved, _ = box_motion(mesh, K, T0, T)
     if not np.all(np.isfinite(T)) or moved > cfg.max_motion_frac * mesh.diameter:
         return fail(PolishStatus.DIVERGED, steps)
     return PolishResult(T, steps, float(inl.mean()), float(np.sqrt(np.average(r * r, weights=np.maximum(wt, 1e-12)))), 1,

@@ -1,0 +1,123 @@
+"""What a stage may read about one object in one frame: the frame, the prepared mesh, the crop
+made at the start pose (ARCHITECTURE section 2, steps 1-3) and the scorer. Built once; stages do
+not change it.
+
+Conventions: poses (4, 4) float64 T_cam_obj of the bounding-box-centred mesh, metres; K (3, 3)
+of the full image; the crop's K_crop = A K (crop.py).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import InputError
+from ..geometry.camera import scale_intrinsics
+from ..render import Light, PreparedMesh, RenderResult, render, render_strided, subsample
+from .candidate import Candidate, Source, Status
+from .crop import crop_box_from_pose, warp_depth, warp_rgb
+from .inputs import CropInputs, crop_inputs, grid_depth_from_crop
+from .score import pose_score
+
+SCORE_STRIDE = 2  # candidates are scored on every 2nd crop pixel (the polish's render stride too)
+
+
+@dataclass(frozen=True, eq=False)
+class Frame:
+    """rgb: (H, W, 3) uint8; depth: (H, W) float32 metres, 0 = invalid; K: (3, 3); all checked."""
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    K: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class Crop:
+    """The crop at pose P0 and the network's inputs there. status: OK, or why it cannot be
+    refined (OUT_OF_IMAGE, NOT_VISIBLE, NO_DEPTH)."""
+
+    P0: np.ndarray
+    status: Status
+    K_crop: np.ndarray
+    K_grid: np.ndarray
+    depth_crop: np.ndarray  # observed depth in the crop, unmasked (polish and score mask themselves)
+    render: RenderResult  # the crop render at P0
+    inputs: CropInputs
+    grid_xyz: np.ndarray
+    grid_mask: np.ndarray
+    grid_ren_depth: np.ndarray
+    grid_real_depth: np.ndarray
+
+    @property
+    def runs_network(self) -> bool:
+        return self.status in (Status.OK, Status.NO_DEPTH)
+
+
+def make_crop(frame: Frame, mesh: PreparedMesh, P0: np.ndarray, rho: float, size: int, stride: int) -> Crop:
+    """Crop from P0, render once at P0, network inputs. Raises InputError when P0 cannot be cropped."""
+    box = crop_box_from_pose(mesh, frame.K, P0, rho, size)
+    K_crop = box.K_crop(frame.K)
+    K_grid = scale_intrinsics(K_crop, stride)
+    ren = render(mesh, K_crop, P0, (size, size), light=Light(), background=0.5)
+    grid = render(mesh, K_grid, P0, (size // stride, size // stride), shade=False)
+    depth_crop = warp_depth(frame.depth, box)
+    inp = crop_inputs(warp_rgb(frame.rgb, box), depth_crop, ren.rgb, ren.depth, ren.mask, K_crop, P0[:3, 3], mesh.diameter / 2)
+    status = Status.OK
+    if not box.overlaps(*frame.rgb.shape[:2]):
+        status = Status.OUT_OF_IMAGE
+    elif grid.mask.sum() == 0:
+        status = Status.NOT_VISIBLE
+    elif not np.any(inp.real_depth_masked > 0):
+        status = Status.NO_DEPTH
+    return Crop(P0, status, K_crop, K_grid, depth_crop, ren, inp, grid.xyz_obj, grid.mask, grid.depth,
+                grid_depth_from_crop(inp.real_depth_masked, stride), )
+
+
+def croppable(mesh: PreparedMesh, K: np.ndarray, T: np.ndarray, rho: float, size: int) -> bool:
+    """Whether the refiner's crop can be made at T (not for a pose partly behind the camera)."""
+    try:
+        crop_box_from_pose(mesh, K, T, rho, size)
+        return True
+    except InputError:
+        return False
+
+
+@dataclass(frozen=True, eq=False)
+class Context:
+    """One object in one frame: its start pose `initial`, the crop there (None when it cannot be
+    cropped), the status that crop gives, and whether a mask was given."""
+
+    frame: Frame
+    mesh: PreparedMesh
+    initial: np.ndarray
+    crop: Crop | None
+    status: Status
+    message: str = ""
+    has_mask: bool = False
+
+    @property
+    def runs(self) -> bool:
+        """Whether the stages run (the crop is usable)."""
+        return self.status is Status.OK
+
+    def score(self, c: Candidate) -> Candidate:
+        """c scored in this context's crop (kept if already scored); the strided render is kept."""
+        if c.score is not None:
+            return c
+        cr = self.crop
+        if c.source is Source.INITIAL and np.array_equal(c.pose, cr.P0):
+            ren = subsample(cr.render, SCORE_STRIDE)  # the crop render made before the network
+        else:
+            ren = render_strided(self.mesh, cr.K_crop, c.pose, cr.depth_crop.shape, SCORE_STRIDE)
+        sc = pose_score(self.mesh, cr.K_crop, c.pose, cr.depth_crop, stride=SCORE_STRIDE, ren=ren).score
+        return c.but(score=float(sc), render=ren)
+
+
+def make_context(frame: Frame, mesh: PreparedMesh, P0: np.ndarray, rho: float, size: int, stride: int,
+                 has_mask: bool = False) -> Context:
+    try:
+        crop = make_crop(frame, mesh, P0, rho, size, stride)
+    except InputError as exc:  # this object only: the others of refine_many go on
+        return Context(frame, mesh, P0, None, Status.INVALID_POSE, str(exc), has_mask)
+    return Context(frame, mesh, P0, crop, crop.status, "", has_mask)
