@@ -18,7 +18,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from scflow2 import HypothesisConfig, PoseRefiner, RefinerConfig, default_model_dir
+from scflow2 import PoseRefiner, RefinerConfig, Source, default_model_dir
 from scflow2.overlay import AFTER_BGR, BEFORE_BGR, GT_BGR, draw_overlay
 from scflow2_training.bench.frames import make_frames, paper_jitter_pose, zoo_sources
 from scflow2_training.bench.sweep import evaluate_pose
@@ -30,10 +30,10 @@ PANELS, SIDE = 4, 320
 def main(n: int = 64, out: str = "benchmarks/hypotheses_overlay.png", mode: str = "rescue", seed: int = 0) -> None:
     frames = make_frames(zoo_sources(registry_cache=Path("cache/meshes")), n, seed=seed, progress=False)
     on = PoseRefiner.from_onnx(default_model_dir())
-    off_cfg, chosen, label = {"rescue": (RefinerConfig(hypotheses=HypothesisConfig(enabled=False)), "hypothesis", "no rescue"),
-                              "turn": (RefinerConfig(hypotheses=HypothesisConfig(turn_deg=0.0)), "turned", "no turn check"),
+    off_cfg, chosen, label = {"rescue": (RefinerConfig(multistart_below=0.0), Source.MULTISTART, "no rescue"),
+                              "turn": (RefinerConfig(turn_below=0.0), Source.TURNED, "no turn check"),
                               "mask": (RefinerConfig(), None, "no mask"),
-                              "relocate": (RefinerConfig(relocate_below=0.0), "relocated", "no re-location")}[mode]
+                              "relocate": (RefinerConfig(relocate_below=0.0), Source.RELOCATED, "no re-location")}[mode]
     off = PoseRefiner.from_onnx(default_model_dir(), config=off_cfg)
     panels = []
     for f in frames:
@@ -41,7 +41,7 @@ def main(n: int = 64, out: str = "benchmarks/hypotheses_overlay.png", mode: str 
         a = off.refine(f.rgb, f.depth, f.K, f.mesh, T0)
         b = on.refine(f.rgb, f.depth, f.K, f.mesh, T0, mask=f.mask if mode == "mask" else None)
         ok = lambda T: evaluate_pose(f, T)["add_m"] < 0.1 * f.diameter  # noqa: E731
-        fired = b.recentred if mode == "mask" else b.chosen == chosen
+        fired = b.recentred if mode == "mask" else b.chosen is chosen
         if not fired or ok(a.pose) or not ok(b.pose):
             continue
         layers = [(f.mesh, f.T_gt, GT_BGR, "ground truth"), (f.mesh, T0, BEFORE_BGR, "initial"),

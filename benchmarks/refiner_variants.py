@@ -4,27 +4,26 @@ rates per level, and how often the divergence guard fired.
 
     python benchmarks/refiner_variants.py MODEL_DIR LEVELS N VARIANTS_JSON [SEED]
     python benchmarks/refiner_variants.py sdk/scflow2/models/default 10,30,40,50 40 \
-        '{"noreg": {"register": {"enabled": false}}, "default": {}}'
+        '{"noreg": {"register_below": 0}, "default": {}}'
     python benchmarks/refiner_variants.py sdk/scflow2/models/default paper 64 '{...}'
 
 LEVELS "paper": initial poses drawn like the paper's training jitter (bench_noise --paper-jitter);
 then ADD < 0.1 d recall and median ADD are printed too.
 
-VARIANTS_JSON maps a name to RefinerConfig keyword arguments; "register", "polish",
-"initial_polish" and "hypotheses" take the keyword arguments of RegisterConfig / PolishConfig /
-HypothesisConfig.
+VARIANTS_JSON maps a name to RefinerConfig keyword arguments; "guard" and "selection" take the
+keyword arguments of GuardConfig / SelectionRule, e.g. '{"m05": {"selection": {"margin": 0.05}}}'.
 """
 
 import json
 import sys
 from pathlib import Path
 
-from scflow2 import HypothesisConfig, PolishConfig, RefinerConfig, RegisterConfig
+from scflow2 import GuardConfig, RefinerConfig, SelectionRule
 from scflow2_training.bench.frames import make_frames, zoo_sources
 from scflow2_training.bench.methods import Scflow2Method, initial_method
 from scflow2_training.bench.sweep import run_paper_jitter, run_sweep
 
-NESTED = {"register": RegisterConfig, "polish": PolishConfig, "initial_polish": PolishConfig, "hypotheses": HypothesisConfig}
+NESTED = {"guard": GuardConfig, "selection": SelectionRule}
 
 
 def main(model: str, levels: str, n: str, variants: str, seed: str = "0") -> None:
