@@ -147,7 +147,7 @@ def test_refine_from_camera_json_and_a_3x4_pose_with_a_status_not_ok(scene, tmp_
     proc = _run(args)
     assert proc.returncode == EXIT_NOT_OK, proc.stderr
     res = json.loads((tmp_path / "result.json").read_text())
-    assert res["status"] != "ok" and f"status {res['status']}" in proc.stderr and res["message"] in proc.stderr
+    assert res["status"] != "ok" and f"status {res['status']}" in proc.stderr and res["message"].replace("mask=", "--mask") in proc.stderr
     assert cli_main(args + ["--exit-zero"]) == EXIT_OK
 
 

@@ -29,6 +29,15 @@ EXIT_CODES = f"""exit status: {EXIT_OK} every object's status is ok; {EXIT_NOT_O
 rejected by the refiner, or output not writable. Output poses are T_cam_obj in metres."""
 
 
+_API_TO_FLAGS = (("pass units='mm'", "pass --mesh-units mm"), ("mask=", "--mask"))  # hints as a CLI user types them
+
+
+def _cli_terms(message: str) -> str:
+    for api, flag in _API_TO_FLAGS:
+        message = message.replace(api, flag)
+    return message
+
+
 class _HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
     """Shows each option's default, except where there is none to show (required, unset, off)."""
 
@@ -88,7 +97,7 @@ def _refine_inputs(args):
     try:
         mesh = PreparedMesh(args.mesh, units=args.mesh_units)
     except InputError as exc:
-        raise CliInputError(f"--mesh: {str(exc).replace('pass units=' + repr('mm'), 'pass --mesh-units mm')}") from None
+        raise CliInputError(f"--mesh: {_cli_terms(str(exc))}") from None
     return rgb, depth, camera, mesh, pose, mask, scale_mm
 
 
@@ -121,7 +130,7 @@ def _cmd_refine(args) -> int:
     cv2.imwrite(str(out / "overlay.png"), img)
     print(json.dumps({"status": res.status.value, "pose_units": "m", "pose": res.pose.tolist()}))
     if res.status != Status.OK:
-        print(f"scflow2 refine: status {res.status.value} (chosen {chosen}): {res.message}", file=sys.stderr)
+        print(f"scflow2 refine: status {res.status.value} (chosen {chosen}): {_cli_terms(res.message)}", file=sys.stderr)
     return _exit_status(res.status == Status.OK, args)
 
 
