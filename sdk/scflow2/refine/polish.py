@@ -76,7 +76,7 @@ class PolishStatus(str, Enum):
 @dataclass(frozen=True)
 class PolishConfig:
     """Depth polish settings (module docstring; the evidence for the defaults is in
-    benchmarks/DECISIONS.md, from `python -m scflow2_training.bench.polish variants`).
+    benchmarks/DECISIONS.md, from `python -m scflow2_training.bench.polish --variants`).
 
     steps: Gauss-Newton steps (<= MAX_STEPS); kernel: "tukey" | "huber"; gates and
     noise_floor in metres; min_inliers, min_inlier_frac: fewer associated inliers than this
