@@ -21,7 +21,7 @@ import math
 from dataclasses import dataclass
 from decimal import Decimal, InvalidOperation
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Iterable, Iterator, Sequence
 
 import cv2
 import numpy as np
@@ -302,21 +302,49 @@ def _parse_row(row: list[str], where: str) -> BopEstimate:
     return BopEstimate(ids[0], ids[1], ids[2], score, _frozen(T), time_s)
 
 
-def read_results_csv(path: str | Path) -> list[BopEstimate]:
-    """path: BOP results CSV (header optional, t in mm) -> estimates in file order, metres."""
-    path = Path(path)
+def _csv_lines(path: Path) -> Iterator[tuple[int, list[str]]]:
+    """path: BOP results CSV -> (line number, stripped fields) of each data line."""
     if not path.is_file():
         raise InputError(f"results CSV not found at {path}; pass the path of a BOP results file.")
     with path.open(newline="") as f:
         rows = list(csv.reader(f))
-    out = []
     for line_no, row in enumerate(rows, start=1):
         if not row or all(not c.strip() for c in row):
             continue
         if line_no == 1 and [c.strip() for c in row] == list(CSV_HEADER):
             continue
-        out.append(_parse_row([c.strip() for c in row], f"{path} line {line_no}"))
-    return out
+        yield line_no, [c.strip() for c in row]
+
+
+def read_results_csv(path: str | Path) -> list[BopEstimate]:
+    """path: BOP results CSV (header optional, t in mm) -> estimates in file order, metres."""
+    path = Path(path)
+    return [_parse_row(row, f"{path} line {n}") for n, row in _csv_lines(path)]
+
+
+def read_results_csv_skipping(path: str | Path) -> tuple[list[BopEstimate], list[str]]:
+    """path: BOP results CSV -> (the estimates of its well-formed lines in file order, one message
+    per malformed line). Raises InputError when no line is well-formed."""
+    path = Path(path)
+    out, bad = [], []
+    for n, row in _csv_lines(path):
+        try:
+            out.append(_parse_row(row, f"{path} line {n}"))
+        except InputError as exc:
+            bad.append(str(exc))
+    if bad and not out:
+        raise InputError(f"no line of {path} is a BOP results row; the first: {bad[0]}")
+    return out, bad
+
+
+def parse_results_row(fields: Sequence[str], where: str) -> BopEstimate:
+    """fields: the 7 text fields of one results row (t in mm); where: named in errors -> BopEstimate (metres)."""
+    return _parse_row([str(c).strip() for c in fields], where)
+
+
+def format_results_row(est: BopEstimate) -> list[str]:
+    """est: T_cam_obj in metres -> its 7 results-CSV text fields (t in mm), as write_results_csv writes them."""
+    return _format_row(est, 0)
 
 
 def _format_row(est: BopEstimate, k: int) -> list[str]:

@@ -23,6 +23,7 @@ EXIT_OK = 0  # every object's status is OK
 EXIT_ERROR = 1  # the SDK rejected an input or the model, or an output could not be written
 EXIT_USAGE = 2  # a bad flag, or an input file that cannot be read (as argparse)
 EXIT_NOT_OK = 3  # refined, but some object's status is not OK (see --exit-zero)
+EXIT_INTERRUPTED = 130  # Ctrl-C: refine-bop's output holds the images done so far
 DEFAULT_OUT = Path("scflow2_out")
 EXIT_CODES = f"""exit status: {EXIT_OK} every object's status is ok; {EXIT_NOT_OK} refined, but some status is not ok
 (--exit-zero: {EXIT_OK}); {EXIT_USAGE} bad flag or unreadable / malformed input file; {EXIT_ERROR} input or model
@@ -134,6 +135,20 @@ def _cmd_refine(args) -> int:
     return _exit_status(res.status == Status.OK, args)
 
 
+def _refine_bop_engine(args):
+    """--engine local: the PoseRefiner itself; ray: a RayEngine of the same model and settings."""
+    if args.engine == "local":
+        if args.address is not None or args.workers is not None:
+            raise CliInputError("--address and --workers apply to --engine ray; add --engine ray or drop them.")
+        return _model(args)
+    from . import RefinerConfig, default_model_dir
+    from .engines import RayEngine
+
+    config = RefinerConfig(relocate_below=0.0) if args.no_relocate else RefinerConfig()
+    return RayEngine(args.model or default_model_dir(), config, threads=args.threads or 1, address=args.address,
+                     workers=args.workers)
+
+
 def _cmd_refine_bop(args) -> int:
     from .refine_bop import refined_name, report_path, run_refine_bop
 
@@ -141,13 +156,18 @@ def _cmd_refine_bop(args) -> int:
     out = DEFAULT_OUT / refined_name(results) if args.out is None else Path(args.out)
     if out.suffix.lower() != ".csv":
         out = out / refined_name(results)
-    model = _model(args)
     try:
-        run = run_refine_bop(model, Path(args.dataset), results, out, split=args.split,
-                             overlay_dir=Path(args.overlays) if args.overlays else None, iterations=args.iterations)
+        engine = _refine_bop_engine(args)
+        run = run_refine_bop(engine, Path(args.dataset), results, out, split=args.split,
+                             overlay_dir=Path(args.overlays) if args.overlays else None, iterations=args.iterations,
+                             resume=not args.no_resume)
     except InputError as exc:  # errors inside an image are reported per row; these are the dataset's and the CSV's
         raise CliInputError(str(exc)) from None
     print(f"{run.summary()}; wrote {out} and {report_path(out)}")
+    for line in run.details():
+        print(line)
+    if run.interrupted:
+        return EXIT_INTERRUPTED
     return _exit_status(run.all_ok, args)
 
 
@@ -244,7 +264,10 @@ def _add_refine_bop(sub) -> None:
                        allow_abbrev=False, epilog=EXIT_CODES, description="""\
 Refine every row of a BOP results CSV. Writes OUT.csv (BOP's columns, unchanged) and beside it
 OUT.report.csv (scene_id, im_id, obj_id, status, chosen, score, image_time_s, moved_mm,
-rotated_deg, message per row); prints moved / kept / not-OK counts.""")
+rotated_deg, message per row); prints moved / kept / not-OK counts. Rows are written as their
+images finish and OUT.done.jsonl records them: a re-run with the same --out skips the images
+done; an image that cannot be read keeps its input poses (status error, with the reason); Ctrl-C
+leaves the images done so far (exit 130).""")
     p.add_argument("--dataset", required=True, help="BOP dataset root (holding SPLIT/ and models/)")
     p.add_argument("--results", required=True, help="input BOP results CSV (METHOD_DATASET-SPLIT.csv)")
     p.add_argument("--out", default=None, help="output BOP CSV, or a folder to write METHOD-scflow2_DATASET-SPLIT.csv into "
@@ -252,6 +275,16 @@ rotated_deg, message per row); prints moved / kept / not-OK counts.""")
     p.add_argument("--split", default="test", help="the dataset's split folder")
     p.add_argument("--overlays", help="folder for one before/after overlay PNG per image, each object tagged with its id "
                                       "and status (default: none)")
+    p.add_argument("--engine", choices=["local", "ray"], default="local",
+                   help="local: refine here, one image after another; ray: one task per image on a Ray cluster's "
+                        "workers (needs pip install 'scflow2[ray]')")
+    p.add_argument("--address", default=None, help="--engine ray: a running cluster, HEAD_IP:6379 or 'auto' "
+                                                   "(default: start a local one on this machine)")
+    p.add_argument("--workers", type=int, default=None, help="--engine ray: workers, each one refiner with --threads "
+                                                             "threads (1 unless given) (default: the cluster's CPUs / "
+                                                             "--threads)")
+    p.add_argument("--no-resume", action="store_true",
+                   help="refine every image again (default: skip the images OUT.done.jsonl records as done)")
     _refine_args(p)
     p.set_defaults(func=_cmd_refine_bop)
 
