@@ -7,6 +7,8 @@ and a before/after evaluation of a BOP results file (entry point: `scflow2_train
     sweep     per-instance metrics, aggregates, the noise and iteration sweeps, `main`
     report    Markdown / JSON / PNG of the sweeps and of the BOP evaluation
     bop_eval  a BOP results file before / after scflow2 refinement, `main_bop`
+    latency   refine's latency per level on the same frames, with ICP, stages and FLOPs
+              (`python -m scflow2_training.bench.latency`; latency_report, flops)
 
 Protocol (EVALUATION.md): for each level L the initial pose is the GT pose rotated by exactly
 L degrees about a uniform random axis (pivot: object origin) and shifted by exactly L mm in a

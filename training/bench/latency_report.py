@@ -118,42 +118,49 @@ def _by_label(agg: dict, rows: Sequence[str], cell) -> list[list[str]]:
     return [[k] + [cell(a, k) for a in agg.values()] for k in rows]
 
 
-def markdown(data: dict) -> str:
-    meta, agg, costs = data["meta"], data["aggregates"], data["graphs"]
-    labels = list(agg)
-    peak = meta["numpy_peak_gflops"]
+def _time_lines(meta: dict, agg: dict) -> list[str]:
+    """The header, the refine-time table and the ICP table."""
     lines = ["# Latency of PoseRefiner.refine (640x480 synthetic RGB-D, novel meshes)", "",
              f"Command: `{meta['command']}`  ",
              f"Date: {meta['date']}; model: `{meta['model']}`; onnxruntime threads: {meta['threads']}; n = {meta['n']} "
              f"a level, {meta['paper_n']} paper jitter; seed {meta['seed']}; repeats {meta['repeats']}; meshes: "
              f"{meta['meshes']} ({meta['meshes_warmed']} in these frames, each prepared and refined once before timing); "
              f"wall time {meta['wall_s']:.0f} s; peak memory {meta['peak_rss_mib']:.0f} MiB; "
-             f"numpy float32 matmul peak {peak:.1f} GFLOP/s.", "",
+             f"numpy float32 matmul peak {meta['numpy_peak_gflops']:.1f} GFLOP/s.", "",
              "Warm refine: the wall time of `refine` on a mesh already prepared and refined once. First refine: "
-             "the first `refine` of a newly built `PreparedMesh` (its build, `prepare`, timed apart).", ""]
-    lines += ["## Refine time (ms)", ""] + _table(
-        ["cases", "n", "p50", "p90", "p99", "max", "first p50", "first p90", "first max", "prepare p50"],
-        [[k, str(a["scflow2"]["n"]), *(_f(a["scflow2"][q]) for q in ("p50", "p90", "p99", "max")),
-          *(_f(a["first"][q]) for q in ("p50", "p90", "max")), _f(a["first"]["prepare_ms_p50"], 1)] for k, a in agg.items()])
+             "the first `refine` of a newly built `PreparedMesh` (its build, `prepare`, timed apart).", "",
+             "## Refine time (ms)", ""]
+    lines += _table(["cases", "n", "p50", "p90", "p99", "max", "first p50", "first p90", "first max", "prepare p50"],
+                    [[k, str(a["scflow2"]["n"]), *(_f(a["scflow2"][q]) for q in ("p50", "p90", "p99", "max")),
+                      *(_f(a["first"][q]) for q in ("p50", "p90", "max")), _f(a["first"]["prepare_ms_p50"], 1)]
+                     for k, a in agg.items()])
     lines += ["", "## Open3D ICP on the same cases (ms)", ""]
     if meta.get("icp_skipped"):
-        lines.append(f"Skipped: {meta['icp_skipped']}.")
-    else:
-        lines += ["Point-to-plane, Tukey kernel (`bench/methods.py` IcpMethod), from the same starts, timed in the same run.", ""]
-        lines += _table(["cases", "ICP p50", "ICP p90", "ICP max", "scflow2 p50", "scflow2 / ICP (p50)"],
-                        [[k, *(_f(a["icp"][q]) for q in ("p50", "p90", "max")), _f(a["scflow2"]["p50"]), f"{a['ratio_p50']:.2f}"]
-                         for k, a in agg.items() if "icp" in a])
+        return lines + [f"Skipped: {meta['icp_skipped']}."]
+    lines += ["Point-to-plane, Tukey kernel (`bench/methods.py` IcpMethod), from the same starts, timed in the same run.", ""]
+    return lines + _table(["cases", "ICP p50", "ICP p90", "ICP max", "scflow2 p50", "scflow2 / ICP (p50)"],
+                          [[k, *(_f(a["icp"][q]) for q in ("p50", "p90", "max")), _f(a["scflow2"]["p50"]),
+                            f"{a['ratio_p50']:.2f}"] for k, a in agg.items() if "icp" in a])
+
+
+def _accuracy_lines(agg: dict) -> list[str]:
     methods = [m for m in METHODS if all(m in a["accuracy"] for a in agg.values())]
-    lines += ["", f"## Accuracy on the same cases (x 100; made worse: MSSD grew by > {DEGRADED_MARGIN} d)", ""]
-    lines += _table(["cases"] + [f"ADD(-S) < {ADD_THRESHOLD} d {m}" for m in methods] + [f"BOP AR {m}" for m in methods]
-                    + [f"made worse {m}" for m in methods if m != "initial"],
-                    [[k] + [_pct(a["accuracy"][m]["add_recall"]) for m in methods] + [_pct(a["accuracy"][m]["ar"]) for m in methods]
-                     + [_pct(a["accuracy"][m]["degraded"]) for m in methods if m != "initial"] for k, a in agg.items()])
+    refined = [m for m in methods if m != "initial"]
+    head = (["cases"] + [f"ADD(-S) < {ADD_THRESHOLD} d {m}" for m in methods] + [f"BOP AR {m}" for m in methods]
+            + [f"made worse {m}" for m in refined])
+    rows = [[k] + [_pct(a["accuracy"][m][q]) for q, ms in (("add_recall", methods), ("ar", methods), ("degraded", refined))
+                   for m in ms] for k, a in agg.items()]
+    return ["", f"## Accuracy on the same cases (x 100; made worse: MSSD grew by > {DEGRADED_MARGIN} d)", ""] + _table(head, rows)
+
+
+def _stage_lines(agg: dict) -> list[str]:
+    """Stage breakdowns (warm and first refine), how often each stage ran, `chosen` shares."""
+    labels = list(agg)
     keys = stage_keys([{k: 0 for k in a["stages"]} for a in agg.values()])
-    lines += ["", "## Stage breakdown of the warm refine: median (p90) ms over the cases where the stage ran", "",
-              "`encoder`, `iterations` (iteration + pose-head graphs) and `numpy` are parts of `network`, and of "
-              "`multistart` / `relocate` when they run the network (summed over every network run of the call); "
-              "`total` is the whole call.", ""]
+    lines = ["", "## Stage breakdown of the warm refine: median (p90) ms over the cases where the stage ran", "",
+             "`encoder`, `iterations` (iteration + pose-head graphs) and `numpy` are parts of `network`, and of "
+             "`multistart` / `relocate` when they run the network (summed over every network run of the call); "
+             "`total` is the whole call.", ""]
     lines += _table(["stage"] + labels, _by_label(agg, keys, lambda a, k: (
         f"{a['stages'][k]['p50']:.1f} ({a['stages'][k]['p90']:.1f})" if k in a["stages"] else "-")))
     lines += ["", "## How often each stage ran (% of cases where its key appears): warm refine", ""]
@@ -164,23 +171,32 @@ def markdown(data: dict) -> str:
         f"{a['first_stages'][k]['p50']:.1f} ({_pct(a['first_stages'][k]['share'])})" if k in a["first_stages"] else "-")))
     chosen = list(dict.fromkeys(c for a in agg.values() for c in list(a["chosen"]) + list(a["first_chosen"])))
     lines += ["", "## `chosen` of the returned pose (% of cases): warm refine (first refine)", ""]
-    lines += _table(["chosen"] + labels, _by_label(agg, chosen, lambda a, c: (
+    return lines + _table(["chosen"] + labels, _by_label(agg, chosen, lambda a, c: (
         f"{_pct(a['chosen'].get(c, 0.0))} ({_pct(a['first_chosen'].get(c, 0.0))})")))
-    lines += ["", "## Arithmetic: the graphs' FLOPs and the achieved rate", "",
-              "FLOPs at batch 1 (`bench/flops.py`: 2 x the multiply-adds of Conv / ConvTranspose / MatMul / Gemm / Einsum, "
-              "GridSample 8 a sample; elementwise ops not counted):", ""]
+
+
+def _flops_lines(agg: dict, costs: dict, peak: float) -> list[str]:
+    lines = ["", "## Arithmetic: the graphs' FLOPs and the achieved rate", "",
+             "FLOPs at batch 1 (`bench/flops.py`: 2 x the multiply-adds of Conv / ConvTranspose / MatMul / Gemm / Einsum, "
+             "GridSample 8 a sample; elementwise ops not counted):", ""]
     lines += _table(["graph", "file", "MFLOP", "by op (MFLOP)"],
                     [[g, c["file"], f"{c['flops'] / 1e6:.1f}", ", ".join(f"{k} {v / 1e6:.1f}" for k, v in c["by_op"].items())]
                      for g, c in costs.items()])
     lines += ["", "Per warm refine: every graph run counted (batch rows x the graph's FLOPs: the network and any rescue "
               "that runs it); GFLOP/s = those FLOPs / (encoder + iterations time), median over the cases where the "
               f"network ran; against the numpy float32 matmul peak of {peak:.1f} GFLOP/s.", ""]
-    lines += _table(["cases", "network ran %", "iterations p50", "GFLOP p50", "GFLOP p90", "graphs ms p50", "GFLOP/s p50",
-                     "% of matmul peak"],
-                    [[k, _pct(n["ran_share"]), _f(n["iterations_p50"]), f"{n['gflop_p50']:.2f}", f"{n['gflop_p90']:.2f}",
-                      _f(n["network_ms_p50"], 1), _f(n["gflops_p50"], 1), _pct(n["gflops_p50"] / peak if peak else None)]
-                     for k, a in agg.items() for n in [a["network"]]])
-    lines += ["", "![latency](latency.png)", ""]
+    return lines + _table(["cases", "network ran %", "iterations p50", "GFLOP p50", "GFLOP p90", "graphs ms p50",
+                           "GFLOP/s p50", "% of matmul peak"],
+                          [[k, _pct(n["ran_share"]), _f(n["iterations_p50"]), f"{n['gflop_p50']:.2f}", f"{n['gflop_p90']:.2f}",
+                            _f(n["network_ms_p50"], 1), _f(n["gflops_p50"], 1), _pct(n["gflops_p50"] / peak if peak else None)]
+                           for k, a in agg.items() for n in [a["network"]]])
+
+
+def markdown(data: dict) -> str:
+    """latency.md: times, ICP, accuracy, stages, chosen, FLOPs."""
+    meta, agg = data["meta"], data["aggregates"]
+    lines = (_time_lines(meta, agg) + _accuracy_lines(agg) + _stage_lines(agg)
+             + _flops_lines(agg, data["graphs"], meta["numpy_peak_gflops"]) + ["", "![latency](latency.png)", ""])
     return "\n".join(lines)
 
 
