@@ -143,3 +143,12 @@ def test_config_from_json():
         latency.config_from_json('{"no_such": 1}')
     with pytest.raises(InputError):
         latency.config_from_json('{"turn_below": 2.0}')
+
+
+def test_budget_skipped_stages_are_counted(tiny_run):
+    _, data = tiny_run
+    data = json.loads(json.dumps(data, default=latency_report._json_default))
+    data["records"][0]["scflow2"]["budget_skipped"] = ["turn"]
+    data["aggregates"] = latency_report.summarise(data["records"], data["graphs"])
+    assert data["aggregates"]["L5"]["budget_skipped"] == {"turn": 1.0}
+    assert "| turn: skipped by the time budget | 100.0 |" in latency_report.markdown(data)

@@ -203,13 +203,13 @@ def run(frames: Sequence[Frame], refiner: PoseRefiner, levels: Sequence[int], n:
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0],
+    p = argparse.ArgumentParser(prog=PROG, description="\n\n".join(__doc__.split("\n\n")[:2]),
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, default=None, help="output folder (required unless --compare)")
-    p.add_argument("--n", type=int, default=DEFAULT_N, help="instances per noise level")
-    p.add_argument("--seed", type=int, default=1, help="base seed of frames and initial poses (the noise sweep's)")
-    p.add_argument("--levels", type=int, nargs="*", default=list(LATENCY_LEVELS), help="noise levels, deg = mm")
-    p.add_argument("--paper-n", type=int, default=DEFAULT_N, help="paper-jitter instances (0: none)")
+    p.add_argument("--n", type=int, default=DEFAULT_N, help=f"instances per noise level (default {DEFAULT_N})")
+    p.add_argument("--seed", type=int, default=1, help="base seed of frames and initial poses, as the noise sweep's (default 1)")
+    p.add_argument("--levels", type=int, nargs="*", default=list(LATENCY_LEVELS), help=f"noise levels, deg = mm (default {' '.join(map(str, LATENCY_LEVELS))})")
+    p.add_argument("--paper-n", type=int, default=DEFAULT_N, help=f"paper-jitter instances (default {DEFAULT_N}; 0: none)")
     p.add_argument("--repeats", type=int, default=1, help="warm refines per case (its time: their median)")
     p.add_argument("--no-icp", action="store_true", help="skip the Open3D ICP rows")
     p.add_argument("--model", type=Path, default=None, help="model folder (default: the bundled model)")

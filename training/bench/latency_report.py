@@ -89,7 +89,9 @@ def summarise(records: Sequence[dict], costs: dict) -> dict:
              "stages": stage_summary([o["timings_ms"] for o in warm]),
              "first_stages": stage_summary([o["timings_ms"] for o in first]),
              "chosen": _shares([o["chosen"] for o in warm]), "first_chosen": _shares([o["chosen"] for o in first]),
-             "status": _shares([o["status"] for o in warm]), "network": network_summary(warm, costs)}
+             "status": _shares([o["status"] for o in warm]), "network": network_summary(warm, costs),
+             "budget_skipped": {k: sum(k in o.get("budget_skipped", ()) for o in warm) / len(warm)
+                                for k in dict.fromkeys(k for o in warm for k in o.get("budget_skipped", ()))}}
         if all("icp" in r for r in rs):
             a["icp"] = percentiles([r["icp"]["ms"] for r in rs])
             a["ratio_p50"] = a["scflow2"]["p50"] / a["icp"]["p50"]
@@ -164,7 +166,10 @@ def _stage_lines(agg: dict) -> list[str]:
     lines += _table(["stage"] + labels, _by_label(agg, keys, lambda a, k: (
         f"{a['stages'][k]['p50']:.1f} ({a['stages'][k]['p90']:.1f})" if k in a["stages"] else "-")))
     lines += ["", "## How often each stage ran (% of cases where its key appears): warm refine", ""]
-    lines += _table(["stage"] + labels, _by_label(agg, keys, lambda a, k: _pct(a["stages"].get(k, {}).get("share", 0.0))))
+    skipped = list(dict.fromkeys(k for a in agg.values() for k in a.get("budget_skipped", {})))
+    lines += _table(["stage"] + labels, _by_label(agg, keys, lambda a, k: _pct(a["stages"].get(k, {}).get("share", 0.0)))
+                    + [[f"{k}: skipped by the time budget"] + [_pct(a.get("budget_skipped", {}).get(k, 0.0)) for a in agg.values()]
+                       for k in skipped])
     first_keys = stage_keys([{k: 0 for k in a["first_stages"]} for a in agg.values()])
     lines += ["", "## Stage breakdown of the first refine: median ms (% of cases where it ran)", ""]
     lines += _table(["stage"] + labels, _by_label(agg, first_keys, lambda a, k: (
