@@ -3,7 +3,7 @@ layer over the public API.
 
     scflow2 demo [--out DIR]                    bundled sample scene, overlay + JSON
     scflow2 refine --rgb --depth --K --mesh --pose [--out DIR]
-    scflow2 refine-bop --dataset DIR --results IN.csv [--out OUT.csv | DIR]
+    scflow2 refine-bop --dataset DIR --results IN.csv [--out OUT.csv | DIR] [--engine local | ray]
     scflow2 bench render | refine | noise-sweep | bop
 
 Poses written by the CLI are T_cam_obj in metres, whatever the input's units.
