@@ -111,6 +111,8 @@ def test_a_rerun_skips_the_images_done_and_redoes_a_deleted_one(written, local_r
     again = run_refine_bop(refiner, written.root, written.results, out, quiet=True)
     assert again.skipped_images == 3 and "skipped 3 of 3 images" in again.summary()
     assert out.read_text() == src.read_text()
+    with pytest.raises(scflow2.InputError, match="records a run with other settings.*--no-resume"):
+        run_refine_bop(refiner, written.root, written.results, out, iterations=2, quiet=True)
     lines = journal_path(out).read_text().splitlines()
     journal_path(out).write_text("\n".join(l for l in lines if '"im_id": 2,' not in l) + "\n")
     redone = run_refine_bop(refiner, written.root, written.results, out, quiet=True)
@@ -196,8 +198,11 @@ def test_ray_output_equals_the_local_output_with_a_broken_image_isolated_and_res
     assert ray_cluster.is_initialized()  # the engine leaves running a cluster it did not start
 
 
-def test_ray_engine_checks_its_arguments():
+def test_ray_engine_checks_its_arguments(written, tmp_path):
     from scflow2.engines import RayEngine
+
+    with pytest.raises(scflow2.InputError, match="must be a PoseRefiner or an engine"):
+        run_refine_bop("model", written.root, written.results, tmp_path / "o.csv")
 
     with pytest.raises(scflow2.InputError, match="workers must be a whole number"):
         RayEngine(scflow2.default_model_dir(), workers=0)
@@ -219,3 +224,11 @@ def test_without_ray_the_cli_says_how_to_install_it_and_scflow2_never_imports_it
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2, proc.stderr
     assert "pip install 'scflow2[ray]'" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_ray_flags_without_the_ray_engine_exit_2(written, tmp_path, capsys):
+    from scflow2.cli import EXIT_USAGE, main
+
+    rc = main(["refine-bop", "--dataset", str(written.root), "--results", str(written.results), "--out",
+               str(tmp_path / "o.csv"), "--workers", "2"])
+    assert rc == EXIT_USAGE and "--address and --workers apply to --engine ray" in capsys.readouterr().err

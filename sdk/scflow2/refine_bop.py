@@ -21,6 +21,7 @@ import numpy as np
 
 from . import PoseRefiner, Status
 from .bop import BopDataset, BopEstimate, read_results_csv_skipping
+from .errors import InputError
 from .geometry.se3 import nearest_rotation, rotation_angle_deg
 from .journal import RunJournal, journal_path, rows_digest
 from .overlay import AFTER_BGR, BEFORE_BGR, NOT_OK_BGR, Layer, draw_overlay
@@ -92,10 +93,12 @@ class BopRefinement:
 
     def details(self) -> list[str]:
         """Lines for what did not go through: failed images, malformed input lines, an interruption."""
-        lines = [f"{len(self.failed_images)} images failed (input poses kept; the next run tries them again):",
+        n = len(self.failed_images)
+        lines = [f"{n} image{'s' * (n != 1)} failed (input poses kept; the next run tries again):",
                  *(f"  {f}" for f in self.failed_images)] if self.failed_images else []
         if self.malformed_lines:
-            lines += [f"{len(self.malformed_lines)} input lines are not results rows, left out:",
+            lines += [f"{len(self.malformed_lines)} input line{'s' * (len(self.malformed_lines) != 1)} not a results row, "
+                      "left out:",
                       *(f"  {m}" for m in self.malformed_lines)]
         if self.interrupted:
             lines.append("interrupted: the output holds the images done so far; run the same command again to finish.")
@@ -263,6 +266,9 @@ def run_refine_bop(refiner, dataset: Path, results: Path, out: Path, split: str 
     from .engines import LocalEngine
 
     engine = LocalEngine(refiner) if isinstance(refiner, PoseRefiner) else refiner
+    if not (callable(getattr(engine, "run", None)) and isinstance(getattr(engine, "settings", None), dict)):
+        raise InputError(f"refiner must be a PoseRefiner or an engine of scflow2.engines (LocalEngine, RayEngine), "
+                         f"got {type(refiner).__name__}.")
     job = BopJob(Path(dataset), split, iterations, None if overlay_dir is None else Path(overlay_dir))
     BopDataset(job.dataset, split=split)  # a wrong root or split stops here, before any work
     rows, malformed = read_results_csv_skipping(results)
