@@ -1,7 +1,7 @@
 """Record the refiner's returned poses on a fixed set of held-out frames, and compare two records:
 the behaviour check for changes to the refine pipeline that should not change what it returns.
 
-    python benchmarks/pipeline_poses.py record OUT.json [--paper-n 64] [--sweep-n 24] [--seed 1]
+    python benchmarks/pipeline_poses.py record OUT.json [--paper-n 64] [--sweep-n 24] [--seed 1] [--config JSON]
     python benchmarks/pipeline_poses.py compare BEFORE.json AFTER.json
 
 The set: the paper-jitter frames of seed 1 (`bench_noise --paper-jitter --seed 1`, held out) and the
@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from scflow2 import PoseRefiner, default_model_dir
+from scflow2 import GuardConfig, PoseRefiner, RefinerConfig, SelectionRule, default_model_dir
 from scflow2.geometry.se3 import rotation_angle_deg
 from scflow2.metrics import add, adds
 from scflow2_training.bench.frames import initial_poses, make_frames, zoo_sources
@@ -48,7 +48,9 @@ def _cases(args) -> list[tuple[str, object, np.ndarray]]:
 def record(args) -> None:
     from tqdm import tqdm
 
-    refiner = PoseRefiner.from_onnx(default_model_dir())
+    kw = {k: {"guard": GuardConfig, "selection": SelectionRule}[k](**v) if k in ("guard", "selection") else v
+          for k, v in json.loads(args.config).items()}
+    refiner = PoseRefiner.from_onnx(default_model_dir(), config=RefinerConfig(**kw))
     rows = []
     for key, f, T0 in tqdm(_cases(args), desc="refine", file=sys.stderr):
         res = refiner.refine(f.rgb, f.depth, f.K, f.mesh, T0)
@@ -57,7 +59,8 @@ def record(args) -> None:
         rows.append({"case": key, "mesh": f.name, "diameter_m": f.diameter, "pose": res.pose.tolist(),
                      "status": res.status.value, "chosen": str(getattr(res.chosen, "value", res.chosen)),
                      "score": res.score, "add_m": add(f.points, res.pose, f.T_gt), "adds_m": err(res.pose),
-                     "initial_adds_m": err(T0), "total_ms": res.timings_ms.get("total", float("nan"))})
+                     "initial_adds_m": err(T0), "total_ms": res.timings_ms.get("total", float("nan")),
+                     "network_poses": len(res.poses) - 1})
     Path(args.out).write_text(json.dumps({"seed": args.seed, "paper_n": args.paper_n, "sweep_n": args.sweep_n,
                                           "rows": rows}, indent=1))
     _summary(rows, Path(args.out).name)
@@ -72,9 +75,11 @@ def _summary(rows: list[dict], name: str) -> dict:
                       "add_0.1d": float(np.mean([r["add_m"] < 0.1 * r["diameter_m"] for r in rs])),
                       "adds_0.1d": float(np.mean(np.array([r["adds_m"] for r in rs]) < 0.1 * d)),
                       "worse": int(sum(r["adds_m"] > r["initial_adds_m"] + 0.02 * r["diameter_m"] for r in rs)),
-                      "median_ms": float(np.median([r["total_ms"] for r in rs]))}
+                      "median_ms": float(np.median([r["total_ms"] for r in rs])),
+                      "network_poses": float(np.mean([r.get("network_poses", np.nan) for r in rs]))}
     print(f"{name}: " + "; ".join(f"{g} n {s['n']} ADD<0.1d {100 * s['add_0.1d']:.1f} % ADD(-S) {100 * s['adds_0.1d']:.1f} %"
-                                  f" worse {s['worse']} median {s['median_ms']:.0f} ms" for g, s in out.items()))
+                                  f" worse {s['worse']} median {s['median_ms']:.0f} ms, {s['network_poses']:.1f} network poses"
+                                  for g, s in out.items()))
     return out
 
 
@@ -106,6 +111,7 @@ def main(argv=None) -> None:
     r.add_argument("--seed", type=int, default=1, help="frame and initial-pose seed (default 1: held out)")
     r.add_argument("--paper-n", type=int, default=64, help="paper-jitter frames (default 64)")
     r.add_argument("--sweep-n", type=int, default=24, help="noise-sweep frames per level (default 24)")
+    r.add_argument("--config", default="{}", help="RefinerConfig keyword arguments as JSON (guard, selection nested)")
     c = sub.add_parser("compare", help="list the instances whose returned pose differs")
     c.add_argument("before")
     c.add_argument("after")

@@ -324,6 +324,6 @@ def test_register_never_nan_and_flags_failures():
     noisy = np.where(np.random.default_rng(0).random(depth_crop.shape) < 0.5, np.nan, depth_crop)
     assert np.all(np.isfinite(register_pose(fr.mesh, K_crop, fr.T_gt, noisy).pose))
     assert register_pose(fr.mesh, K_crop, fr.T_gt, depth_crop, RegisterConfig(enabled=False)).status is PolishStatus.DISABLED
-    for bad in ({"distances_m": ()}, {"steps_per_distance": 0}, {"rescue_below": 2.0}):
+    for bad in ({"distances_m": ()}, {"steps_per_distance": 0}, {"render_stride": 0}):
         with pytest.raises(ValueError):
             RegisterConfig(**bad)

@@ -493,3 +493,40 @@ def test_chosen_names_the_returned_pose_for_every_status(refiner, frame):
             assert not np.allclose(res.pose, T, atol=1e-9)
         assert (res.status is Status.OK) == (res.message == "")
     assert {Status.OK, Status.INVALID_POSE, Status.OUT_OF_IMAGE, Status.NO_DEPTH, Status.UNSUPPORTED} <= seen
+
+
+def test_a_time_budget_skips_the_stages_that_would_not_fit(frame):
+    """A budget no stage fits: every stage that applied is named in budget_skipped and the
+    input's own (scored) version comes back; a budget everything fits: the same result as none."""
+    from scflow2.geometry import perturb_pose
+
+    T0 = perturb_pose(frame.T_init, 5.0, 0.005, np.random.default_rng(2))
+    ref = PoseRefiner.from_onnx(scflow2.default_model_dir())
+    tight = ref.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0, budget_ms=1.0)
+    assert "network" in tight.budget_skipped and "polish" in tight.budget_skipped
+    assert tight.chosen is Source.INITIAL and "network" not in tight.timings_ms
+    np.testing.assert_array_equal(tight.pose, T0)
+    free, none = (ref.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0, budget_ms=b) for b in (1e6, None))
+    assert free.budget_skipped == () and free.chosen is none.chosen
+    np.testing.assert_allclose(free.pose, none.pose, atol=1e-12)
+    for bad in (0.0, -5.0, "fast"):
+        with pytest.raises(InputError, match="budget_ms"):
+            ref.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0, budget_ms=bad)
+    with pytest.raises(InputError, match="budget_ms"):
+        RefinerConfig(budget_ms=0.0)
+
+
+def test_early_stop_ends_the_iterations_once_the_update_has_converged(frame, monkeypatch):
+    """With a convergence bar of 5 % of the diameter: from the ground truth (updates of ~3-5 %)
+    the network stops after its first iteration, from 30 deg off (updates of ~25 %) it goes on;
+    early_stop=False always runs the model's 6 iterations."""
+    import scflow2.refine.network as network
+    from scflow2.geometry import perturb_pose
+
+    monkeypatch.setattr(network, "CONVERGED_MOVE", 0.05)
+    d = scflow2.default_model_dir()
+    on, off = (PoseRefiner.from_onnx(d, config=RefinerConfig(select_by_score=False, early_stop=e)) for e in (True, False))
+    far = perturb_pose(frame.T_gt, 30.0, 0.02, np.random.default_rng(4))
+    a, b, c = (r.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T) for r, T in ((on, frame.T_gt), (off, frame.T_gt), (on, far)))
+    assert len(a.poses) == 2 and len(b.poses) == 7 and len(c.poses) > 2
+    np.testing.assert_allclose(a.poses[1], b.poses[1], atol=1e-9)  # the same first iteration

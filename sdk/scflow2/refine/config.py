@@ -80,7 +80,8 @@ class RefinerConfig:
     stage off).
 
     rho: crop side / projected object extent; iterations: network iterations (None: the model's
-    default); passes: network passes (each re-crops at the previous pass's pose);
+    default); passes: network passes (each re-crops at the previous pass's pose); early_stop: end
+    a pass once the network's update has converged (network.CONVERGED_MOVE);
     select_by_score: False returns the network's guarded pose alone (no depth stages);
     polish: the depth polish; register_below: registration (nearest-neighbour ICP) of a best
     pose scoring below this (0: off); multistart_below: the network again from turned and
@@ -88,11 +89,13 @@ class RefinerConfig:
     turn_below: the turn check about the mesh's principal axis below this score; relocate_below:
     without a mask, look for the object on the depth edges when the best scores below this;
     mask_recentre_below: with a mask, re-centre an initial pose whose silhouette covers less
-    than this fraction of it."""
+    than this fraction of it; budget_ms: a time budget per call: a stage that would not fit (its
+    typical cost, stages.py) is skipped and named in RefineResult.budget_skipped (None: none)."""
 
     rho: float = field(default=1.1, metadata=_range(0.5, 4.0, " (crop side / object extent)"))
     iterations: int | None = field(default=None, metadata=_range(0, MAX_ITERATIONS, optional=True, integer=True))
     passes: int = field(default=1, metadata=_range(1, 4, integer=True))
+    early_stop: bool = True
     select_by_score: bool = True
     guard: GuardConfig = GuardConfig()
     selection: SelectionRule = SelectionRule()
@@ -102,6 +105,7 @@ class RefinerConfig:
     turn_below: float = field(default=0.9, metadata=_range(0.0, 1.0, " (score; 0: off)"))
     relocate_below: float = field(default=0.5, metadata=_range(0.0, 1.0, " (score; 0: off)"))
     mask_recentre_below: float = field(default=0.5, metadata=_range(0.0, 1.0, " (fraction of the mask; 0: never)"))
+    budget_ms: float | None = field(default=None, metadata=_range(1.0, 1e6, " (milliseconds)", optional=True))
 
     def __post_init__(self):
         _validate(self)

@@ -95,6 +95,11 @@ class Context:
     status: Status
     message: str = ""
     has_mask: bool = False
+    deadline: float | None = None  # time.perf_counter() by which the call should end (the budget)
+
+    def fits(self, cost_ms: float, now: float) -> bool:
+        """Whether a stage of this typical cost can still run within the budget."""
+        return self.deadline is None or now + cost_ms / 1e3 <= self.deadline
 
     @property
     def runs(self) -> bool:
@@ -115,9 +120,9 @@ class Context:
 
 
 def make_context(frame: Frame, mesh: PreparedMesh, P0: np.ndarray, rho: float, size: int, stride: int,
-                 has_mask: bool = False) -> Context:
+                 has_mask: bool = False, deadline: float | None = None) -> Context:
     try:
         crop = make_crop(frame, mesh, P0, rho, size, stride)
     except InputError as exc:  # this object only: the others of refine_many go on
-        return Context(frame, mesh, P0, None, Status.INVALID_POSE, str(exc), has_mask)
-    return Context(frame, mesh, P0, crop, crop.status, "", has_mask)
+        return Context(frame, mesh, P0, None, Status.INVALID_POSE, str(exc), has_mask, deadline)
+    return Context(frame, mesh, P0, crop, crop.status, "", has_mask, deadline)

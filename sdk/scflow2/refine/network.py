@@ -16,6 +16,8 @@ from .graphs import Graphs
 from .induced_flow import pose_induced_flow, reference_projection
 from .pose_update import compose_pose, relative_field
 
+CONVERGED_MOVE = 0.01  # stop iterating once no object point moved more than this x the diameter
+
 
 @dataclass
 class NetworkRun:
@@ -38,8 +40,17 @@ def _stack(xs, dt=np.float32) -> np.ndarray:
     return np.ascontiguousarray(np.stack(xs).astype(dt))
 
 
-def iterate(graphs: Graphs, manifest, crops: list[Crop], n_iter: int, runs: list[NetworkRun], timings: dict) -> None:
-    """One pass for a batch of crops: appends each iteration's pose (and confidence) to runs."""
+def _moved(P: np.ndarray, Q: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    """(B,) bound on how far any point within radius of the object's centre moved from P to Q."""
+    dR = np.einsum("bij,bkj->bik", Q[:, :3, :3], P[:, :3, :3])
+    angle = np.arccos(np.clip((np.trace(dR, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0))
+    return np.linalg.norm(Q[:, :3, 3] - P[:, :3, 3], axis=1) + angle * radii
+
+
+def iterate(graphs: Graphs, manifest, crops: list[Crop], n_iter: int, runs: list[NetworkRun], timings: dict,
+            diameters: np.ndarray | None = None) -> None:
+    """One pass for a batch of crops: appends each iteration's pose (and confidence) to runs. With
+    diameters ((B,) metres), the pass ends early once every object's update has converged."""
     t0 = time.perf_counter()
     enc = graphs.encode(*(_stack([getattr(c.inputs, k) for c in crops]) for k in ("real_rgb", "real_xyz", "ren_rgb", "ren_xyz")))
     timings["encoder"] = timings.get("encoder", 0.0) + time.perf_counter() - t0
@@ -70,21 +81,24 @@ def iterate(graphs: Graphs, manifest, crops: list[Crop], n_iter: int, runs: list
         if not manifest.shape_constraint:
             lookup = it.aux_flow
         # P_k = update(exp(dx) T_{k-1} P0, rot6d, dt)  (mode from the manifest)
-        P = compose_pose(manifest.pose_update, P, P0, it.dx_global.astype(np.float64),
-                         head.rot6d.astype(np.float64), head.dt.astype(np.float64))
+        P_prev, P = P, compose_pose(manifest.pose_update, P, P0, it.dx_global.astype(np.float64),
+                                    head.rot6d.astype(np.float64), head.dt.astype(np.float64))
         for b in range(B):
             runs[b].trajectory.append(P[b].copy())
             if it.confidence is not None:
                 runs[b].confidences.append(float(it.confidence[b]))
         timings["iterations"] = timings.get("iterations", 0.0) + t3 - t2
         timings["numpy"] = timings.get("numpy", 0.0) + (t2 - t1) + time.perf_counter() - t3
+        if diameters is not None and np.all(_moved(P_prev, P, diameters / 2) < CONVERGED_MOVE * diameters):
+            break
 
 
 def run_passes(graphs: Graphs, manifest, crops: list[Crop | None], n_iter: int, passes: int, recrop,
-               timings: dict) -> list[NetworkRun]:
+               timings: dict, diameters: list[float] | None = None) -> list[NetworkRun]:
     """The network's passes for each crop (pass k > 1 re-crops and re-renders at the previous
     pass's pose, through recrop(index, pose) -> Crop | None). Crops that cannot run (None, or
-    a status other than OK / NO_DEPTH) keep a trajectory of their P0 alone."""
+    a status other than OK / NO_DEPTH) keep a trajectory of their P0 alone. diameters: per crop,
+    metres, to end a pass early once it has converged (None: always n_iter iterations)."""
     runs = [NetworkRun([c.P0] if c is not None else []) for c in crops]
     todo = [(i, c) for i, c in enumerate(crops) if c is not None and c.runs_network]
     for k in range(passes if n_iter else 0):
@@ -95,5 +109,6 @@ def run_passes(graphs: Graphs, manifest, crops: list[Crop | None], n_iter: int, 
             todo = [(i, c) for i, c in todo if c is not None and c.runs_network]
             timings["recrop"] = timings.get("recrop", 0.0) + time.perf_counter() - t0
         if todo:
-            iterate(graphs, manifest, [c for _, c in todo], n_iter, [runs[i] for i, _ in todo], timings)
+            d = None if diameters is None else np.array([diameters[i] for i, _ in todo])
+            iterate(graphs, manifest, [c for _, c in todo], n_iter, [runs[i] for i, _ in todo], timings, d)
     return runs

@@ -39,6 +39,14 @@ from .stages import (
 CHOSEN = tuple(s.value for s in Source)  # RefineResult.chosen values
 
 
+@dataclass
+class Trace:
+    """Per object: each stage's time (ms) and the stages the budget left out."""
+
+    timings: dict[str, float] = field(default_factory=dict)
+    skipped: list[str] = field(default_factory=list)
+
+
 @dataclass(frozen=True)
 class RefineResult:
     """pose: (4, 4) float64 T_cam_obj, metres, the returned pose; initial_pose: the input (after
@@ -49,7 +57,8 @@ class RefineResult:
     came back unchanged); message: why, when status is not OK; confidence: the network's own after
     its last iteration (None when it did not run or the model has none); timings_ms: per stage,
     and "total"; recentred: the start was re-centred on the given mask; input_rotation_error:
-    max |R^T R - I| of the given pose (it was projected onto SO(3) when > 0)."""
+    max |R^T R - I| of the given pose (it was projected onto SO(3) when > 0); budget_skipped: the
+    stages that would have run but did not fit the time budget (RefinerConfig.budget_ms)."""
 
     pose: np.ndarray
     initial_pose: np.ndarray
@@ -62,6 +71,7 @@ class RefineResult:
     confidence: float | None = None
     recentred: bool = False
     input_rotation_error: float = 0.0
+    budget_skipped: tuple[str, ...] = ()
 
 
 class PoseRefiner:
@@ -115,20 +125,25 @@ class PoseRefiner:
         relocate = (RelocateStage(cfg, n_iter, head + turn, self.run_stages, m.crop_size, m.stride),) if cfg.relocate_below else ()
         return head + rescues + relocate
 
-    def run_stages(self, ctxs: list[Context], stages: tuple[Stage, ...], timings: list[dict] | None = None) -> list[Selection | None]:
-        """The loop: per object, the input scored, then each stage that applies proposes and
-        select() decides. -> a Selection per context (None where the crop is unusable)."""
+    def run_stages(self, ctxs: list[Context], stages: tuple[Stage, ...], traces: list[Trace] | None = None) -> list[Selection | None]:
+        """The loop: per object, the input scored, then each stage that applies (and fits the
+        object's time budget) proposes and select() decides. -> a Selection per context (None
+        where the crop is unusable)."""
+        traces = traces if traces is not None else [Trace() for _ in ctxs]
         sels = [Selection.start(ctx.score(Candidate(ctx.initial, Source.INITIAL))) if ctx.runs else None for ctx in ctxs]
         for stage in stages:
             todo = [i for i, (ctx, sel) in enumerate(zip(ctxs, sels)) if sel is not None and stage.applies(ctx, sel)]
+            t0 = time.perf_counter()
+            for i in [i for i in todo if not ctxs[i].fits(stage.cost_ms, t0)]:
+                traces[i].skipped.append(stage.name)  # it would not fit the budget
+            todo = [i for i in todo if ctxs[i].fits(stage.cost_ms, t0)]
             if not todo:
                 continue
-            t0 = time.perf_counter()
             proposals = stage.run([ctxs[i] for i in todo], [sels[i] for i in todo])
             for i, props in zip(todo, proposals):
                 sels[i] = select(ctxs[i], sels[i], props, self.config.selection, self._guard(), self.min_confidence, stage.rescue)
-            for i in todo if timings is not None else ():
-                timings[i][stage.name] = timings[i].get(stage.name, 0.0) + (time.perf_counter() - t0) * 1e3
+            for i in todo:
+                traces[i].timings[stage.name] = traces[i].timings.get(stage.name, 0.0) + (time.perf_counter() - t0) * 1e3
         return sels
 
     def judge(self, ctx: Context, c: Candidate) -> Candidate:
@@ -141,18 +156,26 @@ class PoseRefiner:
         return g if self.config.select_by_score else GuardConfig(**{**g.__dict__, "override_score": None})
 
     # -- the public calls -----------------------------------------------------------------
-    def refine(self, rgb, depth, K, mesh, pose, *, iterations: int | None = None, mask=None) -> RefineResult:
+    def refine(self, rgb, depth, K, mesh, pose, *, iterations: int | None = None, mask=None,
+               budget_ms: float | None = None) -> RefineResult:
         """rgb: (H, W, 3) uint8 RGB; depth: (H, W) float32 metres, 0 = invalid; K: (3, 3);
         mesh: trimesh.Trimesh (metres) | path | PreparedMesh; pose: (4, 4) T_cam_obj metres;
         mask: optional (H, W) bool of the object's visible pixels (a detector's or segmenter's),
-        used to re-centre an initial pose that misses it (RefinerConfig.mask_recentre_below)."""
-        return self.refine_many(rgb, depth, K, [mesh], [pose], iterations=iterations, masks=[mask])[0]
+        used to re-centre an initial pose that misses it (RefinerConfig.mask_recentre_below);
+        budget_ms: this call's time budget (None: RefinerConfig.budget_ms)."""
+        return self.refine_many(rgb, depth, K, [mesh], [pose], iterations=iterations, masks=[mask], budget_ms=budget_ms)[0]
 
-    def refine_many(self, rgb, depth, K, meshes, poses, *, iterations: int | None = None, masks=None) -> list[RefineResult]:
+    def refine_many(self, rgb, depth, K, meshes, poses, *, iterations: int | None = None, masks=None,
+                    budget_ms: float | None = None) -> list[RefineResult]:
         """Several objects of one frame, batched through the graphs. meshes, poses: sequences
         of equal length (one mesh and one initial pose per object); masks: None, or one (H, W)
-        bool mask (or None) per object (see refine)."""
+        bool mask (or None) per object (see refine); budget_ms: the call's time budget, for all
+        its objects (None: RefinerConfig.budget_ms)."""
         t_start = time.perf_counter()
+        budget = budget_ms if budget_ms is not None else self.config.budget_ms
+        if budget is not None and not (isinstance(budget, (int, float)) and budget > 0):
+            raise InputError(f"budget_ms must be None or a positive number of milliseconds, got {budget!r}.")
+        deadline = None if budget is None else t_start + budget / 1e3
         rgb = check_rgb(rgb)
         frame = Frame(rgb, check_depth(depth, rgb.shape[:2]), check_K(K))
         if len(meshes) != len(poses) or not len(poses):
@@ -169,7 +192,7 @@ class PoseRefiner:
         # work on bounding-box-centred meshes (as in training); convert back at the end
         centred = [self.prepare_mesh(m).centred for m in meshes]
         to_centred = [make_pose(np.eye(3), c) for _, c in centred]  # T_obj_centred
-        timings = [{"mesh_prepare": (time.perf_counter() - t_start) * 1e3} for _ in poses]
+        traces = [Trace({"mesh_prepare": (time.perf_counter() - t_start) * 1e3}) for _ in poses]
         starts, recentred = [], []
         for i, ((m, _), P, M) in enumerate(zip(centred, inputs, masks)):
             t0 = time.perf_counter()
@@ -177,12 +200,12 @@ class PoseRefiner:
             starts.append(Q if Q is not None else P @ to_centred[i])
             recentred.append(Q is not None)
             if M is not None:
-                timings[i]["mask_recentre"] = (time.perf_counter() - t0) * 1e3
+                traces[i].timings["mask_recentre"] = (time.perf_counter() - t0) * 1e3
         t0 = time.perf_counter()  # crop and render at the start
-        ctxs = [make_context(frame, m, P0, self.config.rho, self.manifest.crop_size, self.manifest.stride, M is not None)
-                for (m, _), P0, M in zip(centred, starts, masks)]
+        ctxs = [make_context(frame, m, P0, self.config.rho, self.manifest.crop_size, self.manifest.stride, M is not None,
+                             deadline) for (m, _), P0, M in zip(centred, starts, masks)]
         net_timings: dict[str, float] = {"crop_render": time.perf_counter() - t0}
-        sels = self.run_stages(ctxs, self.stages(n_iter, net_timings), timings)
+        sels = self.run_stages(ctxs, self.stages(n_iter, net_timings), traces)
         if not self.config.select_by_score:  # network only: its guarded pose, whatever it scores
             sels = [s if s is None else Selection(s.pool, s.anchor, next(
                 (c for c in s.pool if c.source is Source.NETWORK and not c.rejected), s.initial)) for s in sels]
@@ -190,13 +213,13 @@ class PoseRefiner:
         results = []
         for i, (ctx, sel) in enumerate(zip(ctxs, sels)):
             back = se3_inverse(to_centred[i])
-            res = self._result(ctx, sel, inputs[i], recentred[i], errors[i], back)
-            res.timings_ms.update({**timings[i], **shared, "total": (time.perf_counter() - t_start) * 1e3})
+            res = self._result(ctx, sel, inputs[i], recentred[i], errors[i], back, tuple(traces[i].skipped))
+            res.timings_ms.update({**traces[i].timings, **shared, "total": (time.perf_counter() - t_start) * 1e3})
             results.append(res)
         return results
 
     def _result(self, ctx: Context, sel: Selection | None, initial: np.ndarray, recentred: bool, error: float,
-                back: np.ndarray) -> RefineResult:
+                back: np.ndarray, skipped: tuple[str, ...] = ()) -> RefineResult:
         """The RefineResult of one object (poses converted back from the centred mesh)."""
         if sel is None:  # the crop is unusable: the input returned unchanged
             msg = ctx.message or STATUS_MESSAGES[ctx.status]
@@ -209,7 +232,7 @@ class PoseRefiner:
         msg = "" if status is Status.OK else STATUS_MESSAGES[status].format(score=best.score, why=sel.network_rejected())
         pose = initial.copy() if best.source is Source.INITIAL and not recentred else best.pose @ back
         return RefineResult(pose, initial, [T @ back for T in traj], status, float(best.score), best.source, {}, msg,
-                            net.confidence if net is not None else None, recentred, error)
+                            net.confidence if net is not None else None, recentred, error, skipped)
 
     def _iterations(self, iterations: int | None) -> int:
         n = iterations if iterations is not None else (

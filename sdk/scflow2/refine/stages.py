@@ -47,6 +47,7 @@ Judge = Callable[[Context, Candidate], Candidate]  # score + guard verdict, with
 class Stage(Protocol):
     name: str
     rescue: bool
+    cost_ms: float  # its typical time per object on a 2-core CPU: a budget skips it when it would not fit
 
     def applies(self, ctx: Context, sel: Selection) -> bool: ...
 
@@ -66,8 +67,9 @@ class Network:
             return None
 
     def run(self, ctxs: Sequence[Context], crops: list[Crop | None], passes: int) -> list[NetworkRun]:
+        d = [c.mesh.diameter for c in ctxs] if self.cfg.early_stop else None
         return run_passes(self.graphs, self.manifest, crops, self.n_iter, passes,
-                          lambda i, T: self.crop(ctxs[i], T), self.timings)
+                          lambda i, T: self.crop(ctxs[i], T), self.timings, d)
 
 
 def _candidate(run: NetworkRun, source: Source, floor: float = 0.0) -> Candidate:
@@ -75,7 +77,7 @@ def _candidate(run: NetworkRun, source: Source, floor: float = 0.0) -> Candidate
 
 
 class NetworkStage:
-    name, rescue = "network", False
+    name, rescue, cost_ms = "network", False, 45
 
     def __init__(self, net: Network):
         self.net = net
@@ -104,7 +106,7 @@ class PolishStage:
     input scores best but low, the best refined pose's polish (a pose a centimetre off can score
     as low as a far worse input and reach the truth only through its polish)."""
 
-    name, rescue = "polish", False
+    name, rescue, cost_ms = "polish", False, 15
 
     def __init__(self, config: RefinerConfig):
         self.cfg = config
@@ -133,7 +135,7 @@ class RegisterStage:
     """Nearest-neighbour ICP (register.py) of the best candidate when it still scores below
     register_below: reaches further than the polish (a rotation of 15-30 deg)."""
 
-    name, rescue = "register", False
+    name, rescue, cost_ms = "register", False, 10
 
     def __init__(self, config: RefinerConfig):
         self.cfg = config
@@ -157,7 +159,7 @@ class MultiStartStage:
     passes the guard is polished (and registered if it still scores low). Runs when the best
     scores below multistart_below, which a multi-start pose must then reach."""
 
-    name, rescue = "multistart", True
+    name, rescue, cost_ms = "multistart", True, 300
 
     def __init__(self, net: Network, judge: Judge):
         self.net, self.judge, self.cfg = net, judge, net.cfg
@@ -192,7 +194,7 @@ class TurnStage:
     turns about a near-symmetry axis that the network and the polish leave. Not after a
     diverged network pose."""
 
-    name, rescue = "turn", True
+    name, rescue, cost_ms = "turn", True, 25
 
     def __init__(self, config: RefinerConfig):
         self.cfg = config
@@ -216,7 +218,7 @@ class RelocateStage:
     placements, and run the stages before this one (but the multi-start) from there; each
     result the depth supports is proposed."""
 
-    name, rescue = "relocate", True
+    name, rescue, cost_ms = "relocate", True, 400
 
     def __init__(self, config: RefinerConfig, n_iter: int, sub_stages: tuple, run_stages, crop_size: int, stride: int):
         self.cfg, self.n_iter, self.sub_stages, self.run_stages = config, n_iter, sub_stages, run_stages
@@ -236,7 +238,7 @@ class RelocateStage:
         ren = render_strided(m, K, P0, depth.shape, MASK_STRIDE)  # (one for all starts)
         starts = [Q for Q in (recentre_on_mask(m, K, P0, depth, M, ren=ren) for _, M in found)
                   if croppable(m, K, Q, self.cfg.rho, self.size)]
-        subs = [make_context(ctx.frame, m, Q, self.cfg.rho, self.size, self.stride) for Q in starts]
+        subs = [make_context(ctx.frame, m, Q, self.cfg.rho, self.size, self.stride, deadline=ctx.deadline) for Q in starts]
         out = []
         for sub, sel in zip(subs, self.run_stages(subs, self.sub_stages)):
             if sel is not None and sel.status(self.cfg.selection) is Status.OK:
