@@ -128,7 +128,7 @@ def _timed_refine(refiner: PoseRefiner, frame: Frame, mesh, T0: np.ndarray, coun
 
 
 def _outcome(res, ms: float, rows: dict) -> dict:
-    out = {"ms": ms, "timings_ms": dict(res.timings_ms), "chosen": res.chosen.value, "status": res.status.value,
+    out = {"ms": ms, "timings_ms": dict(res.timings_ms), "chosen": getattr(res.chosen, "value", res.chosen), "status": res.status.value,
            "score": float(res.score), "iterations": max(len(res.poses) - 1, 0), "graph_rows": rows}
     skipped = getattr(res, "budget_skipped", None)
     if skipped is not None:

@@ -12,7 +12,7 @@ from typing import Sequence
 import numpy as np
 
 from .protocol import ADD_THRESHOLD, DEGRADED_MARGIN
-from .report import _pyplot
+from .report import pyplot
 from .sweep import aggregate
 
 # stage keys in pipeline order; keys not listed follow in the order they first appear
@@ -207,7 +207,7 @@ def markdown(data: dict) -> str:
 
 def plot(path: Path, data: dict) -> None:
     """Per case label: boxes (whiskers p10-p90, fliers beyond) of warm scflow2, its first refine and ICP."""
-    plt = _pyplot()
+    plt = pyplot()
     agg_labels = list(data["aggregates"])
     recs = data["records"]
     series = [("scflow2", lambda r: r["scflow2"]["ms"], "tab:green"), ("first refine", lambda r: r["first"]["ms"], "tab:olive")]

@@ -40,7 +40,7 @@ def _aggregate_cells(a: dict) -> str:
             f"{a['median_time_ms']:.0f}")
 
 
-def _pyplot():
+def pyplot():
     """matplotlib.pyplot on the non-interactive Agg backend."""
     import matplotlib
 
@@ -123,7 +123,7 @@ def write_sweep_report(out: Path, res: dict, meta: dict) -> None:
 
 
 def _plot_sweep(path: Path, agg: dict, levels: Sequence[float], meta: dict) -> None:
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.5))
     for m in agg:
         y = [100 * agg[m][str(L)]["ar"] for L in levels]
@@ -163,7 +163,7 @@ def write_iteration_report(out: Path, res: dict, meta: dict) -> None:
 
 
 def _plot_iterations(path: Path, res: dict, meta: dict) -> None:
-    plt = _pyplot()
+    plt = pyplot()
     rows = res["rows"]
     ks = [int(k) for k in rows]
     fig, ax = plt.subplots(figsize=(6, 4))
