@@ -530,3 +530,7 @@ def test_early_stop_ends_the_iterations_once_the_update_has_converged(frame, mon
     a, b, c = (r.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T) for r, T in ((on, frame.T_gt), (off, frame.T_gt), (on, far)))
     assert len(a.poses) == 2 and len(b.poses) == 7 and len(c.poses) > 2
     np.testing.assert_allclose(a.poses[1], b.poses[1], atol=1e-9)  # the same first iteration
+    # in a batch, a converged object leaves it and the other goes on as it would alone
+    m = on.refine_many(frame.rgb, frame.depth, frame.K, [frame.mesh] * 2, [frame.T_gt, far])
+    assert len(m[0].poses) == 2 and len(m[1].poses) == len(c.poses)
+    np.testing.assert_allclose(m[1].pose, c.pose, atol=1e-4)  # (batched onnxruntime numerics)

@@ -50,7 +50,7 @@ def _moved(P: np.ndarray, Q: np.ndarray, radii: np.ndarray) -> np.ndarray:
 def iterate(graphs: Graphs, manifest, crops: list[Crop], n_iter: int, runs: list[NetworkRun], timings: dict,
             diameters: np.ndarray | None = None) -> None:
     """One pass for a batch of crops: appends each iteration's pose (and confidence) to runs. With
-    diameters ((B,) metres), the pass ends early once every object's update has converged."""
+    diameters ((B,) metres), an object leaves the batch once its update has converged."""
     t0 = time.perf_counter()
     enc = graphs.encode(*(_stack([getattr(c.inputs, k) for c in crops]) for k in ("real_rgb", "real_xyz", "ren_rgb", "ren_xyz")))
     timings["encoder"] = timings.get("encoder", 0.0) + time.perf_counter() - t0
@@ -83,14 +83,22 @@ def iterate(graphs: Graphs, manifest, crops: list[Crop], n_iter: int, runs: list
         # P_k = update(exp(dx) T_{k-1} P0, rot6d, dt)  (mode from the manifest)
         P_prev, P = P, compose_pose(manifest.pose_update, P, P0, it.dx_global.astype(np.float64),
                                     head.rot6d.astype(np.float64), head.dt.astype(np.float64))
-        for b in range(B):
-            runs[b].trajectory.append(P[b].copy())
+        for b, run in enumerate(runs):
+            run.trajectory.append(P[b].copy())
             if it.confidence is not None:
-                runs[b].confidences.append(float(it.confidence[b]))
+                run.confidences.append(float(it.confidence[b]))
         timings["iterations"] = timings.get("iterations", 0.0) + t3 - t2
         timings["numpy"] = timings.get("numpy", 0.0) + (t2 - t1) + time.perf_counter() - t3
-        if diameters is not None and np.all(_moved(P_prev, P, diameters / 2) < CONVERGED_MOVE * diameters):
+        if diameters is None:
+            continue
+        going = _moved(P_prev, P, diameters / 2) >= CONVERGED_MOVE * diameters
+        if not going.any():
             break
+        if not going.all():  # the converged objects leave the batch
+            keep = np.flatnonzero(going)
+            fixed = {k: v[keep] for k, v in fixed.items()}
+            h, ae, lookup, P, P0, diameters = h[keep], ae[keep], lookup[keep], P[keep], P0[keep], diameters[keep]
+            crops, runs, uv0 = [crops[i] for i in keep], [runs[i] for i in keep], [uv0[i] for i in keep]
 
 
 def run_passes(graphs: Graphs, manifest, crops: list[Crop | None], n_iter: int, passes: int, recrop,
