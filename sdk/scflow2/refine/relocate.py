@@ -3,13 +3,13 @@
 Why: the misses the refiner leaves that no symmetry explains are mostly small objects whose
 initial pose is about a diameter off across the view or along the ray; their crop holds little
 or none of the object, every candidate scores ~0 against the depth and the initial pose is
-returned (`benchmarks/hypotheses.md`, sessions 11-13). A mask of the object says where it is
+returned (`benchmarks/hypotheses.md`). A mask of the object says where it is
 (recentre.py); without one, the object's outline does: an object stands out of its background
 in depth, so its silhouette's contour lies on edges of the depth image. The initial pose's
 silhouette contour, slid across the image and scaled (a chamfer search on the distance
 transform of the depth edges), finds where an outline of that shape lies near the initial pose;
 the silhouette placed there serves as the mask for `recentre_on_mask`, and the refiner runs
-again from the re-centred pose (`PoseRefiner._relocate`).
+again from the re-centred pose (the relocate stage, stages.py).
 
 Conventions: T_cam_obj (4, 4) float64, metres; pixel centres at integer coordinates; depth (H, W)
 float32 metres, 0 = invalid.
