@@ -81,7 +81,7 @@ def test_graph_outputs_match_torch(exported):
 def test_refine_loop_matches_torch(exported, frame):
     model, folder = exported
     rgb, depth, K, pm, T = frame
-    ref = PoseRefiner.from_onnx(folder)
+    ref = PoseRefiner.from_onnx(folder, config=scflow2.RefinerConfig(early_stop=False))  # every iteration, as torch
     P0 = perturb_pose(T, 8, 0.008, np.random.default_rng(3))
     res = ref.refine(rgb, depth, K, pm, P0, iterations=8)
     batch, C = torch_batch(ref, rgb, depth, K, pm, P0)
