@@ -38,7 +38,6 @@ INITIAL_POLISH = PolishConfig(steps=4, max_renders=1, render_stride=4)  # the in
 INITIAL_POLISH_MIN_MOVE = 0.05  # polish the input too when the best moved its box further (diameters)
 MULTISTART_ANGLE_DEG = 30.0  # rotated starts: -/+ this about each camera axis
 MULTISTART_SHIFT = 0.5  # shifted starts: -/+ this x the diameter along the camera's x and y
-MULTISTART_ITERATIONS = 6  # network iterations from each start (3: faster, but one held-out pose made worse)
 TURN_DEG = 30.0  # the turn check's angle about the principal axis
 RELOCATE_STARTS = 3  # placements on the depth edges the stages run again from
 
@@ -67,9 +66,9 @@ class Network:
         except InputError:
             return None
 
-    def run(self, ctxs: Sequence[Context], crops: list[Crop | None], passes: int, n_iter: int | None = None) -> list[NetworkRun]:
+    def run(self, ctxs: Sequence[Context], crops: list[Crop | None], passes: int) -> list[NetworkRun]:
         d = [c.mesh.diameter for c in ctxs] if self.cfg.early_stop else None
-        return run_passes(self.graphs, self.manifest, crops, self.n_iter if n_iter is None else n_iter, passes,
+        return run_passes(self.graphs, self.manifest, crops, self.n_iter, passes,
                           lambda i, T: self.crop(ctxs[i], T), self.timings, d)
 
 
@@ -173,8 +172,7 @@ class MultiStartStage:
                   for H in rotated_starts(sel.best.pose, MULTISTART_ANGLE_DEG, "xyz")
                   + shifted_starts(sel.best.pose, MULTISTART_SHIFT * ctx.mesh.diameter, "xy")]
         start_ctxs = [ctxs[k] for k, _ in starts]
-        runs = self.net.run(start_ctxs, [self.net.crop(ctxs[k], H) for k, H in starts], passes=1,
-                            n_iter=min(self.net.n_iter, MULTISTART_ITERATIONS))
+        runs = self.net.run(start_ctxs, [self.net.crop(ctxs[k], H) for k, H in starts], passes=1)
         out: list[list[Candidate]] = [[] for _ in ctxs]
         for (k, _), r in zip(starts, runs):
             if r.ran:
