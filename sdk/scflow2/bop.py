@@ -79,12 +79,18 @@ def _frozen(a: np.ndarray) -> np.ndarray:
     return a
 
 
-def _pose_from_mm(R: Sequence[float], t_mm: Sequence[float]) -> np.ndarray:
-    """R: 9 row-major numbers; t_mm: 3 numbers, mm -> (4, 4) float64 T_cam_obj in metres."""
+def pose_from_mm(R: Sequence[float], t_mm: Sequence[float]) -> np.ndarray:
+    """R: 9 row-major numbers; t_mm: 3 numbers, mm -> (4, 4) float64 T_cam_obj in metres (a new array)."""
     T = np.eye(4)
     T[:3, :3] = np.asarray(R, dtype=np.float64).reshape(3, 3)
     T[:3, 3] = np.asarray(t_mm, dtype=np.float64) / MM_PER_M
-    return _frozen(T)
+    return T
+
+
+def pose_to_bop(T: np.ndarray) -> dict:
+    """(4, 4) T_cam_obj metres -> {"cam_R_m2c": 9 row-major numbers, "cam_t_m2c": 3 numbers in mm}."""
+    T = np.asarray(T, dtype=np.float64)
+    return {"cam_R_m2c": T[:3, :3].ravel().tolist(), "cam_t_m2c": (T[:3, 3] * MM_PER_M).tolist()}
 
 
 def _mm_text_to_m(text: str) -> float:
@@ -205,7 +211,7 @@ class BopDataset:
             R = _numbers(e.get("cam_R_m2c"), 9, f"{where}.cam_R_m2c")
             t = _numbers(e.get("cam_t_m2c"), 3, f"{where}.cam_t_m2c")
             obj_id = _numbers([e.get("obj_id")], 1, f"{where}.obj_id")[0]
-            out.append(GtInstance(int(obj_id), _pose_from_mm(R, t)))
+            out.append(GtInstance(int(obj_id), _frozen(pose_from_mm(R, t))))
         return out
 
     def gt_info(self, scene_id: int, im_id: int) -> list[dict] | None:

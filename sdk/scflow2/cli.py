@@ -120,7 +120,9 @@ def _cmd_refine(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     chosen = getattr(res.chosen, "value", res.chosen)
-    bop_pose = {"cam_R_m2c": res.pose[:3, :3].ravel().tolist(), "cam_t_m2c": (res.pose[:3, 3] * 1000).tolist()}
+    from .bop import pose_to_bop
+
+    bop_pose = pose_to_bop(res.pose)
     (out / "result.json").write_text(json.dumps({
         "status": res.status.value, "message": res.message, "score": res.score, "chosen": chosen,
         "confidence": res.confidence, "recentred": res.recentred, "pose_units": "m", "pose": res.pose.tolist(),

@@ -27,10 +27,10 @@ from typing import Any
 import cv2
 import numpy as np
 
+from .bop import MM_PER_M, pose_from_mm
 from .errors import InputError
 from .validate import MIN_MEDIAN_DEPTH_M, check_in_front, check_K, check_pose, rotation_deviation
 
-MM_PER_M = 1000.0
 MAX_POSE_DISTANCE_M = 20.0  # farther than this from the camera: a translation in millimetres
 MIN_POSE_DISTANCE_M = 0.02  # nearer than this with millimetres declared: a translation in metres
 
@@ -176,9 +176,7 @@ def _bop_pose(entry: dict, flag: str) -> np.ndarray:
     R, t = _matrix(entry["cam_R_m2c"], flag, "cam_R_m2c"), _matrix(entry["cam_t_m2c"], flag, "cam_t_m2c")
     if R.size != 9 or t.size != 3:
         raise CliInputError(f"{flag}: cam_R_m2c needs 9 numbers (row-major) and cam_t_m2c 3 (mm), got {R.size} and {t.size}.")
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R.reshape(3, 3), t / MM_PER_M
-    return T
+    return pose_from_mm(R, t)
 
 
 def read_pose(text: str, flag: str = "--pose", units: str = "m", im_id: int | None = None,

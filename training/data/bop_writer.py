@@ -29,10 +29,9 @@ from typing import Sequence
 import cv2
 import numpy as np
 
-from scflow2.bop import BopEstimate, write_results_csv
+from scflow2.bop import MM_PER_M, BopEstimate, pose_to_bop, write_results_csv
 from scflow2.geometry.se3 import perturb_pose
 
-MM_PER_M = 1000.0
 DEPTH_SCALE_MM = 0.1  # mm per depth-PNG unit: 0.1 mm steps, up to 6.5 m
 SCENE_ID = 1
 DATASET_NAME = "synth"
@@ -76,7 +75,7 @@ def _write_models(root: Path, sources) -> None:
 
 def _bop_pose(T: np.ndarray, obj_id: int) -> dict:
     """T: (4, 4) T_cam_obj metres -> a scene_gt.json entry (t in mm)."""
-    return {"cam_R_m2c": T[:3, :3].ravel().tolist(), "cam_t_m2c": (T[:3, 3] * MM_PER_M).tolist(), "obj_id": int(obj_id)}
+    return {**pose_to_bop(T), "obj_id": int(obj_id)}
 
 
 def _gt_info(frame) -> dict:

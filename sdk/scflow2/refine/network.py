@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..geometry.se3 import rotation_angle_deg
 from .context import Crop
 from .graphs import Graphs
 from .induced_flow import pose_induced_flow, reference_projection
@@ -42,8 +43,7 @@ def _stack(xs, dt=np.float32) -> np.ndarray:
 
 def _moved(P: np.ndarray, Q: np.ndarray, radii: np.ndarray) -> np.ndarray:
     """(B,) bound on how far any point within radius of the object's centre moved from P to Q."""
-    dR = np.einsum("bij,bkj->bik", Q[:, :3, :3], P[:, :3, :3])
-    angle = np.arccos(np.clip((np.trace(dR, axis1=1, axis2=2) - 1) / 2, -1.0, 1.0))
+    angle = np.deg2rad(rotation_angle_deg(np.einsum("bij,bkj->bik", Q[:, :3, :3], P[:, :3, :3])))
     return np.linalg.norm(Q[:, :3, 3] - P[:, :3, 3], axis=1) + angle * radii
 
 

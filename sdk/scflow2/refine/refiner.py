@@ -14,7 +14,7 @@ from __future__ import annotations
 import threading
 import time
 import weakref
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +25,7 @@ from ..geometry.se3 import make_pose, se3_inverse
 from ..render import PreparedMesh
 from ..validate import check_depth, check_in_front, check_K, check_mask, check_pose, check_rgb, rotation_deviation
 from .candidate import STATUS_MESSAGES, Candidate, Source, Status
-from .config import MAX_ITERATIONS, GuardConfig, RefinerConfig
+from .config import MAX_ITERATIONS, RefinerConfig
 from .context import Context, Frame, make_context
 from .graphs import Graphs
 from .manifest import load_manifest
@@ -85,6 +85,7 @@ class PoseRefiner:
         self._lock = threading.Lock()
         g = config.guard  # the guard's confidence threshold in use: the config's, else the model's calibrated one
         self.min_confidence = g.min_confidence if g.min_confidence is not None else manifest.guard_min_confidence
+        self.guard = g if config.select_by_score else replace(g, override_score=None)  # network only: no depth override
 
     @classmethod
     def from_onnx(cls, folder, providers=None, threads: int | None = None, config: RefinerConfig = RefinerConfig()):
@@ -134,14 +135,15 @@ class PoseRefiner:
         for stage in stages:
             todo = [i for i, (ctx, sel) in enumerate(zip(ctxs, sels)) if sel is not None and stage.applies(ctx, sel)]
             t0 = time.perf_counter()
-            for i in [i for i in todo if not ctxs[i].fits(stage.cost_ms, t0)]:
+            fits = {i: ctxs[i].fits(stage.cost_ms, t0) for i in todo}
+            for i in [i for i in todo if not fits[i]]:
                 traces[i].skipped.append(stage.name)  # it would not fit the budget
-            todo = [i for i in todo if ctxs[i].fits(stage.cost_ms, t0)]
+            todo = [i for i in todo if fits[i]]
             if not todo:
                 continue
             proposals = stage.run([ctxs[i] for i in todo], [sels[i] for i in todo])
             for i, props in zip(todo, proposals):
-                sels[i] = select(ctxs[i], sels[i], props, self.config.selection, self._guard(), self.min_confidence, stage.rescue)
+                sels[i] = select(ctxs[i], sels[i], props, self.config.selection, self.guard, self.min_confidence, stage.rescue)
             for i in todo:
                 traces[i].timings[stage.name] = traces[i].timings.get(stage.name, 0.0) + (time.perf_counter() - t0) * 1e3
         return sels
@@ -149,11 +151,7 @@ class PoseRefiner:
     def judge(self, ctx: Context, c: Candidate) -> Candidate:
         """c scored and given the guard's verdict (for a stage that chooses which proposal to refine)."""
         c = ctx.score(c)
-        return c.but(rejected=guard_reason(self._guard(), self.min_confidence, ctx.initial, c, ctx.mesh.diameter))
-
-    def _guard(self) -> GuardConfig:
-        g = self.config.guard  # network only: no depth override
-        return g if self.config.select_by_score else GuardConfig(**{**g.__dict__, "override_score": None})
+        return c.but(rejected=guard_reason(self.guard, self.min_confidence, ctx.initial, c, ctx.mesh.diameter))
 
     # -- the public calls -----------------------------------------------------------------
     def refine(self, rgb, depth, K, mesh, pose, *, iterations: int | None = None, mask=None,
