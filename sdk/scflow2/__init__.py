@@ -10,6 +10,7 @@ from .render import Appearance, Light, PreparedMesh
 from .refine.candidate import Source, Status
 from .refine.config import GuardConfig, RefinerConfig, SelectionRule
 from .refine.refiner import PoseRefiner, RefineResult
+from .track import MultiObjectTracker, PoseTracker, TrackerConfig, TrackResult, TrackStatus
 
 __version__ = "0.1.0"
 
@@ -22,5 +23,5 @@ def default_model_dir():
 
 
 __all__ = ["InputError", "ModelLoadError", "Scflow2Error", "Appearance", "Light", "PreparedMesh", "PoseRefiner",
-           "GuardConfig", "RefinerConfig", "SelectionRule", "RefineResult", "Source", "Status", "default_model_dir",
-           "__version__"]
+           "GuardConfig", "RefinerConfig", "SelectionRule", "RefineResult", "Source", "Status", "MultiObjectTracker",
+           "PoseTracker", "TrackerConfig", "TrackResult", "TrackStatus", "default_model_dir", "__version__"]

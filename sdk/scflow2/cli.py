@@ -4,6 +4,7 @@ layer over the public API.
     scflow2 demo [--out DIR]                    bundled sample scene, overlay + JSON
     scflow2 refine --rgb --depth --K --mesh --pose [--out DIR]
     scflow2 refine-bop --dataset DIR --results IN.csv [--out OUT.csv | DIR] [--engine local | ray]
+    scflow2 track --frames DIR [--K CAM] --mesh MESH [--pose POSE] [--out DIR]
     scflow2 bench render | refine | noise-sweep | bop
 
 Poses written by the CLI are T_cam_obj in metres, whatever the input's units.
@@ -28,6 +29,9 @@ DEFAULT_OUT = Path("scflow2_out")
 EXIT_CODES = f"""exit status: {EXIT_OK} every object's status is ok; {EXIT_NOT_OK} refined, but some status is not ok
 (--exit-zero: {EXIT_OK}); {EXIT_USAGE} bad flag or unreadable / malformed input file; {EXIT_ERROR} input or model
 rejected by the refiner, or output not writable. Output poses are T_cam_obj in metres."""
+EXIT_CODES_TRACK = f"""exit status: {EXIT_OK} every frame processed (each frame's status in poses.jsonl); {EXIT_USAGE} bad flag or
+unreadable / malformed input file or frame (the lines before it are kept); {EXIT_ERROR} model rejected, or output not
+writable."""
 
 
 _API_TO_FLAGS = (("pass units='mm'", "pass --mesh-units mm"), ("mask=", "--mask"))  # hints as a CLI user types them
@@ -325,6 +329,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_demo)
     _add_refine(sub)
     _add_refine_bop(sub)
+    from .cli_track import add_track_parser
+
+    add_track_parser(sub, _HelpFormatter, EXIT_CODES_TRACK)
     _add_bench(sub)
     return parser
 
