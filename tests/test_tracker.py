@@ -116,6 +116,12 @@ def test_prior_decays_and_restarts_from_rest(mesh):
     np.testing.assert_array_equal(track.predict(0.5), Q)  # the jump into the re-lock is no velocity
 
 
+def test_prior_stops_short_of_the_camera(mesh):
+    track = _Track(mesh, make_pose(np.eye(3), [0, 0, 0.05]), velocity=np.array([0, 0, -0.06, 0, 0, 0]))
+    np.testing.assert_array_equal(track.predict(1.0), track.pose)  # not behind the camera
+    assert not track.velocity.any()
+
+
 def test_lost_when_the_object_leaves_and_reset_clears_it(refiner, mesh, table, sequence):
     cfg = TrackerConfig(lost_after=3)
     tracker = PoseTracker(refiner, mesh, K_QVGA, sequence[0][2], cfg)

@@ -28,7 +28,7 @@ OUT/poses.jsonl, one JSON object per frame: {"im_id", "status" (tracking | predi
 "score" (the refiner's, in [0, 1]), "ms" (update time), "message" (why not tracking, "" when
 tracking), "cam_R_m2c" (9 numbers, row-major), "cam_t_m2c" (3 numbers, mm) as in BOP's
 scene_gt.json, "T_cam_obj" (4x4, metres)}. Only "tracking" is a confident pose: "predicted" and
-"lost" carry the motion prior's pose (lost: after several frames the depth did not support)."""
+"lost" carry the motion prior's pose (lost: the depth has not supported it for several frames)."""
 
 
 def add_track_parser(sub, formatter, epilog: str) -> None:
@@ -63,7 +63,8 @@ tracking / orange predicted / red lost, tagged with the id, status, score and ti
     p.add_argument("--video", action=argparse.BooleanOptionalAction, default=True, help="write OUT/track.mp4")
     p.add_argument("--model", help="model folder (default: the bundled model)")
     p.add_argument("--threads", type=int, default=None, help="onnxruntime intra-op threads (default: min(2, cores))")
-    p.add_argument("--iterations", type=int, default=d.iterations, help="network iterations per frame")
+    p.add_argument("--iterations", type=int, default=d.iterations, help="network iterations, on the frames where the polished "
+                                                                      "prediction scores low (TrackerConfig.network_below)")
     p.set_defaults(func=cmd_track)
 
 
@@ -110,10 +111,10 @@ class _Cameras:
         if self.scale_flag is not None:
             return self.scale_flag, "--depth-scale-mm"
         cam = read_camera(self.text, "--K", im_id=im_id) if self.per_image else self.first
-        if cam.depth_scale_mm is None:
-            return 1.0, "default"
         if not np.allclose(cam.K, self.first.K):
             raise CliInputError(f"--K: cam_K of image {im_id} differs from the first frame's; a track needs one camera.")
+        if cam.depth_scale_mm is None:
+            return 1.0, "default"
         return cam.depth_scale_mm, "the camera file's depth_scale"
 
 
@@ -160,9 +161,11 @@ def cmd_track(args) -> int:
                      obj_id=args.obj_id, index=args.pose_index)
     try:
         mesh = PreparedMesh(args.mesh, units=args.mesh_units)
-        config = TrackerConfig(iterations=args.iterations)
     except InputError as exc:
-        raise CliInputError(f"--mesh: {exc}" if "mesh" in str(exc) else str(exc)) from None
+        raise CliInputError(f"--mesh: {exc}") from None
+    if args.iterations < 0:
+        raise CliInputError(f"--iterations must be 0 or more, got {args.iterations}.")
+    config = TrackerConfig(iterations=args.iterations)
     K = cams.first.K
     tracker = PoseTracker(PoseRefiner.from_onnx(args.model or default_model_dir(), threads=args.threads), mesh, K,
                           pose.T_cam_obj, config)

@@ -31,7 +31,7 @@ from .geometry.se3 import se3_exp, se3_inverse, se3_log
 from .refine.config import MAX_ITERATIONS, RefinerConfig, _range, _validate
 from .refine.refiner import PoseRefiner, RefineResult
 from .render import PreparedMesh
-from .validate import check_depth, check_in_front, check_K, check_pose, check_rgb
+from .validate import MIN_DEPTH_M, check_depth, check_in_front, check_K, check_pose, check_rgb
 
 RESCUE_STAGES_OFF = {"register_below": 0.0, "multistart_below": 0.0, "turn_below": 0.0, "relocate_below": 0.0}
 
@@ -51,9 +51,9 @@ class TrackerConfig:
     network_below: the network runs only for an object whose polished prediction scores below
     this (0: every frame; the polish alone follows a well-predicted small motion at a third of
     the cost); iterations: network iterations when it runs (a pose one frame old needs few);
-    polish: the depth polish (of the prediction, and after the network); rescue: keep the refiner's rescue
-    stages (registration, multi-start, turn, relocation) for low-scoring frames (slow, off: the
-    prior and `reset` handle those frames); budget_ms: the refiner's time budget per update
+    polish: the depth polish (of the prediction, and after the network); rescue: keep the
+    refiner's rescue stages (registration, multi-start, turn, relocation) for low-scoring frames
+    (slow, off: the prior and `reset` handle those frames); budget_ms: the refiner's time budget per update
     (None: none); damping: the share of the last step the prior predicts (0: start from the last
     pose, 1: constant velocity); min_score: the refiner's score a frame needs to count as
     tracking; lost_after: frames in a row below min_score before the status is LOST."""
@@ -87,8 +87,8 @@ class TrackResult:
     (when not TRACKING, the best it found from the prediction, below min_score); ms: wall time
     of the update (for a MultiObjectTracker, of all its objects together); message: why the
     status is not TRACKING ("" when it is); frame: frames since the last reset (0 = the first);
-    predicted: (4, 4) the motion prior's pose, the refinement's start; refine: the
-    RefineResult (None when no refinement ran)."""
+    predicted: (4, 4) the motion prior's pose, the refinement's start; refine: the frame's
+    RefineResult (of the network's pass when it ran and scored higher)."""
 
     pose: np.ndarray
     status: TrackStatus
@@ -112,7 +112,11 @@ class _Track:
     frame: int = 0
 
     def predict(self, damping: float) -> np.ndarray:
-        return se3_exp(damping * self.velocity) @ self.pose if self.velocity.any() else self.pose.copy()
+        P = se3_exp(damping * self.velocity) @ self.pose if self.velocity.any() else self.pose.copy()
+        if P[2, 3] <= MIN_DEPTH_M:  # extrapolated to the camera: stop there
+            self.velocity = np.zeros(6)
+            return self.pose.copy()
+        return P
 
     def observe(self, predicted: np.ndarray, res: RefineResult, cfg: TrackerConfig, ms: float) -> TrackResult:
         """The frame's refinement -> the new state and the frame's TrackResult."""
@@ -121,7 +125,7 @@ class _Track:
         if ok and not self.tracking:
             self.velocity = np.zeros(6)  # a re-lock: the jump from a prediction is no motion
         else:
-            self.velocity = se3_log(pose @ se3_inverse(self.pose))  # a predicted step: damping x the last one
+            self.velocity = se3_log(pose @ se3_inverse(self.pose))  # the step taken: measured, or the prior's own
         self.low = 0 if ok else self.low + 1
         status = TrackStatus.TRACKING if ok else TrackStatus.LOST if self.low >= cfg.lost_after else TrackStatus.PREDICTED
         message = "" if ok else (
