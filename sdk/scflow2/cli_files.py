@@ -99,7 +99,7 @@ def _number(value: Any, flag: str, what: str) -> float:
     return float(value)
 
 
-def _is_scene_file(value: Any) -> bool:
+def is_scene_file(value: Any) -> bool:
     return isinstance(value, dict) and len(value) > 0 and all(str(k).isdigit() for k in value)
 
 
@@ -120,7 +120,7 @@ def read_camera(text: str, flag: str = "--K", im_id: int | None = None) -> Camer
     """text: path or inline value (see the module's Convention); im_id: the image of a whole
     scene_camera.json -> Camera."""
     value = load_value(text, flag)
-    if _is_scene_file(value):
+    if is_scene_file(value):
         value = _pick_image(value, im_id, flag, "scene_camera.json")
     scale = None
     if isinstance(value, dict):
@@ -185,7 +185,7 @@ def read_pose(text: str, flag: str = "--pose", units: str = "m", im_id: int | No
     matrix's translation (BOP JSON is always mm); im_id, obj_id, index: pick one pose from a
     scene_gt.json or an image's list -> PoseInput."""
     value = load_value(text, flag)
-    if _is_scene_file(value):
+    if is_scene_file(value):
         value = _pick_image(value, im_id, flag, "scene_gt.json")
     if isinstance(value, list) and value and isinstance(value[0], dict):
         value = _pick_object(value, obj_id, index, flag)

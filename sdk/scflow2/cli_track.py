@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from .cli_files import (
-    CliInputError, _is_scene_file, depth_in_metres, load_value, read_camera, read_image, read_pose,
+    CliInputError, is_scene_file, depth_in_metres, load_value, read_camera, read_image, read_pose,
 )
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -102,7 +102,7 @@ class _Cameras:
 
     def __init__(self, text: str, first_id: int, scale_flag: float | None):
         self.text, self.scale_flag = text, scale_flag
-        self.per_image = _is_scene_file(load_value(text, "--K"))
+        self.per_image = is_scene_file(load_value(text, "--K"))
         self.first = read_camera(text, "--K", im_id=first_id)
         if scale_flag is not None and scale_flag <= 0:
             raise CliInputError(f"--depth-scale-mm must be positive (mm per depth unit), got {scale_flag:g}.")

@@ -28,7 +28,7 @@ import numpy as np
 
 from .errors import InputError
 from .geometry.se3 import se3_exp, se3_inverse, se3_log
-from .refine.config import MAX_ITERATIONS, RefinerConfig, _range, _validate
+from .refine.config import MAX_ITERATIONS, RefinerConfig, setting_range, validate_settings
 from .refine.refiner import PoseRefiner, RefineResult
 from .render import PreparedMesh
 from .validate import MIN_DEPTH_M, check_depth, check_in_front, check_K, check_pose, check_rgb
@@ -58,17 +58,17 @@ class TrackerConfig:
     pose, 1: constant velocity); min_score: the refiner's score a frame needs to count as
     tracking; lost_after: frames in a row below min_score before the status is LOST."""
 
-    network_below: float = field(default=0.85, metadata=_range(0.0, 1.0, " (score; 0: every frame)"))
-    iterations: int = field(default=2, metadata=_range(0, MAX_ITERATIONS, integer=True))
+    network_below: float = field(default=0.85, metadata=setting_range(0.0, 1.0, " (score; 0: every frame)"))
+    iterations: int = field(default=2, metadata=setting_range(0, MAX_ITERATIONS, integer=True))
     polish: bool = True
     rescue: bool = False
-    budget_ms: float | None = field(default=None, metadata=_range(1.0, 1e6, " (milliseconds)", optional=True))
-    damping: float = field(default=0.9, metadata=_range(0.0, 1.0))
-    min_score: float = field(default=0.5, metadata=_range(0.0, 1.0, " (score)"))
-    lost_after: int = field(default=3, metadata=_range(1, 1000, " (frames)", integer=True))
+    budget_ms: float | None = field(default=None, metadata=setting_range(1.0, 1e6, " (milliseconds)", optional=True))
+    damping: float = field(default=0.9, metadata=setting_range(0.0, 1.0))
+    min_score: float = field(default=0.5, metadata=setting_range(0.0, 1.0, " (score)"))
+    lost_after: int = field(default=3, metadata=setting_range(1, 1000, " (frames)", integer=True))
 
     def __post_init__(self):
-        _validate(self)
+        validate_settings(self)
         for name in ("polish", "rescue"):
             if not isinstance(getattr(self, name), bool):
                 raise InputError(f"TrackerConfig.{name} must be True or False, got {getattr(self, name)!r}.")

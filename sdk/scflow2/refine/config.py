@@ -14,11 +14,12 @@ from ..errors import InputError
 MAX_ITERATIONS = 32
 
 
-def _range(lo: float, hi: float, what: str = "", optional: bool = False, integer: bool = False):
+def setting_range(lo: float, hi: float, what: str = "", optional: bool = False, integer: bool = False):
+    """A dataclass field's metadata: its allowed range (validate_settings checks it)."""
     return {"range": (lo, hi), "what": what, "optional": optional, "integer": integer}
 
 
-def _validate(obj) -> None:
+def validate_settings(obj) -> None:
     """Check every field against its declared range; raise InputError naming it."""
     name = type(obj).__name__
     for f in fields(obj):
@@ -46,15 +47,15 @@ class GuardConfig:
     risky_floor."""
 
     enabled: bool = True
-    max_shift_diameters: float = field(default=1.0, metadata=_range(0.01, 10.0, " (diameters)"))
-    far_shift_diameters: float = field(default=1.5, metadata=_range(0.01, 10.0, " (diameters)"))
-    max_depth_shift: float = field(default=0.2, metadata=_range(0.0, 1.0, " (x the initial distance)"))
-    max_rotation_deg: float = field(default=90.0, metadata=_range(0.1, 180.0, " (degrees)"))
-    min_confidence: float | None = field(default=None, metadata=_range(0.0, 0.999, optional=True))
-    override_score: float | None = field(default=0.4, metadata=_range(0.001, 1.0, optional=True))
+    max_shift_diameters: float = field(default=1.0, metadata=setting_range(0.01, 10.0, " (diameters)"))
+    far_shift_diameters: float = field(default=1.5, metadata=setting_range(0.01, 10.0, " (diameters)"))
+    max_depth_shift: float = field(default=0.2, metadata=setting_range(0.0, 1.0, " (x the initial distance)"))
+    max_rotation_deg: float = field(default=90.0, metadata=setting_range(0.1, 180.0, " (degrees)"))
+    min_confidence: float | None = field(default=None, metadata=setting_range(0.0, 0.999, optional=True))
+    override_score: float | None = field(default=0.4, metadata=setting_range(0.001, 1.0, optional=True))
 
     def __post_init__(self):
-        _validate(self)
+        validate_settings(self)
 
 
 @dataclass(frozen=True)
@@ -65,13 +66,13 @@ class SelectionRule:
     far move, a registration or a relocation; multistart_below for a multi-start end). A polish of
     a refined pose replaces it even when up to tolerance lower."""
 
-    margin: float = field(default=0.03, metadata=_range(0.0, 0.5))
-    floor: float = field(default=0.3, metadata=_range(0.0, 1.0, " (score)"))
-    tolerance: float = field(default=0.02, metadata=_range(0.0, 1.0, " (score)"))
-    risky_floor: float = field(default=0.6, metadata=_range(0.0, 1.0, " (score)"))
+    margin: float = field(default=0.03, metadata=setting_range(0.0, 0.5))
+    floor: float = field(default=0.3, metadata=setting_range(0.0, 1.0, " (score)"))
+    tolerance: float = field(default=0.02, metadata=setting_range(0.0, 1.0, " (score)"))
+    risky_floor: float = field(default=0.6, metadata=setting_range(0.0, 1.0, " (score)"))
 
     def __post_init__(self):
-        _validate(self)
+        validate_settings(self)
 
 
 @dataclass(frozen=True)
@@ -92,23 +93,23 @@ class RefinerConfig:
     than this fraction of it; budget_ms: a time budget per call: a stage that would not fit (its
     typical cost, stages.py) is skipped and named in RefineResult.budget_skipped (None: none)."""
 
-    rho: float = field(default=1.1, metadata=_range(0.5, 4.0, " (crop side / object extent)"))
-    iterations: int | None = field(default=None, metadata=_range(0, MAX_ITERATIONS, optional=True, integer=True))
-    passes: int = field(default=1, metadata=_range(1, 4, integer=True))
+    rho: float = field(default=1.1, metadata=setting_range(0.5, 4.0, " (crop side / object extent)"))
+    iterations: int | None = field(default=None, metadata=setting_range(0, MAX_ITERATIONS, optional=True, integer=True))
+    passes: int = field(default=1, metadata=setting_range(1, 4, integer=True))
     early_stop: bool = True
     select_by_score: bool = True
     guard: GuardConfig = GuardConfig()
     selection: SelectionRule = SelectionRule()
     polish: bool = True
-    register_below: float = field(default=0.6, metadata=_range(0.0, 1.0, " (score; 0: off)"))
-    multistart_below: float = field(default=0.7, metadata=_range(0.0, 1.0, " (score; 0: off)"))
-    turn_below: float = field(default=0.9, metadata=_range(0.0, 1.0, " (score; 0: off)"))
-    relocate_below: float = field(default=0.5, metadata=_range(0.0, 1.0, " (score; 0: off)"))
-    mask_recentre_below: float = field(default=0.5, metadata=_range(0.0, 1.0, " (fraction of the mask; 0: never)"))
-    budget_ms: float | None = field(default=None, metadata=_range(1.0, 1e6, " (milliseconds)", optional=True))
+    register_below: float = field(default=0.6, metadata=setting_range(0.0, 1.0, " (score; 0: off)"))
+    multistart_below: float = field(default=0.7, metadata=setting_range(0.0, 1.0, " (score; 0: off)"))
+    turn_below: float = field(default=0.9, metadata=setting_range(0.0, 1.0, " (score; 0: off)"))
+    relocate_below: float = field(default=0.5, metadata=setting_range(0.0, 1.0, " (score; 0: off)"))
+    mask_recentre_below: float = field(default=0.5, metadata=setting_range(0.0, 1.0, " (fraction of the mask; 0: never)"))
+    budget_ms: float | None = field(default=None, metadata=setting_range(1.0, 1e6, " (milliseconds)", optional=True))
 
     def __post_init__(self):
-        _validate(self)
+        validate_settings(self)
         for name, kind in (("guard", GuardConfig), ("selection", SelectionRule)):
             if not isinstance(getattr(self, name), kind):
                 raise InputError(f"RefinerConfig.{name} must be a {kind.__name__}, got {type(getattr(self, name)).__name__}.")
