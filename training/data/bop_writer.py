@@ -88,7 +88,8 @@ def _gt_info(frame) -> dict:
             "visib_fract": float(visib.sum() / n_all) if n_all else 0.0}
 
 
-def _write_frame(scene_dir: Path, im_id: int, frame) -> None:
+def write_frame(scene_dir: Path, im_id: int, frame) -> None:
+    """One frame's rgb/ and depth/ PNGs (depth in DEPTH_SCALE_MM units, uint16; 0 = none)."""
     cv2.imwrite(str(scene_dir / "rgb" / f"{im_id:06d}.png"), cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))
     units = np.round(frame.depth.astype(np.float64) * MM_PER_M / DEPTH_SCALE_MM)
     units[(units > np.iinfo(np.uint16).max) | ~np.isfinite(units)] = 0  # beyond the PNG's range: no measurement
@@ -124,7 +125,7 @@ def write_bop_dataset(out: Path, images: int, objects: int = 4, seed: int = 0, h
     for k in tqdm(range(images), desc="bop frames", disable=not progress, file=sys.stderr):
         im_id = k + 1
         frame = make_frame(np.random.default_rng([seed, FRAME_SEED_TAG, k]), sources, k, symmetries=False)
-        _write_frame(scene_dir, im_id, frame)
+        write_frame(scene_dir, im_id, frame)
         cameras[str(im_id)] = {"cam_K": frame.K.ravel().tolist(), "depth_scale": DEPTH_SCALE_MM}
         gts[str(im_id)] = [_bop_pose(frame.T_gt, frame.obj_id)]
         infos[str(im_id)] = [_gt_info(frame)]

@@ -18,7 +18,6 @@ import hashlib
 import time
 from dataclasses import dataclass
 from enum import Enum
-from pathlib import Path
 from typing import Callable, Iterable, Literal, Sequence
 
 import manifold3d as mf

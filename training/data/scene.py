@@ -26,7 +26,7 @@ from scflow2.render import Appearance, PreparedMesh, render, render_scene
 
 from .appearance import Texture, background_image, procedural_texture, random_appearance, random_light
 
-_PLANE = PreparedMesh(trimesh.creation.box(extents=(4.0, 4.0, 0.001)), name="plane")
+PLANE = PreparedMesh(trimesh.creation.box(extents=(4.0, 4.0, 0.001)), name="plane")  # the support plane (scenes, sequences)
 _OCCLUDER_SHAPES = [
     trimesh.creation.box(extents=(1.0, 1.0, 1.0)),
     trimesh.creation.icosphere(subdivisions=2, radius=0.5),
@@ -135,7 +135,7 @@ def _support_plane(rng: np.random.Generator, T_cam_obj: np.ndarray, diameter: fl
         n = view
     # plane through c with normal n: the object's bounding sphere lies entirely in front
     c = T_cam_obj[:3, 3] + n * (diameter / 2 + diameter * rng.uniform(0.05, 1.5))
-    return _PLANE, make_pose(_align_z(n), c), Appearance(albedo_fn=_plane_albedo(rng))
+    return PLANE, make_pose(align_z(n), c), Appearance(albedo_fn=plane_albedo(rng))
 
 
 def _add_clutter(rng, items: list, T_cam_obj: np.ndarray, diameter: float, n_occ: int, distractors, cfg) -> None:
@@ -169,7 +169,7 @@ def object_hole_box(K: np.ndarray, T_cam_obj: np.ndarray, diameter: float) -> Ho
     return float(centre_uv[0] - side / 2), float(centre_uv[1] - side / 2), side
 
 
-def _align_z(n: np.ndarray) -> np.ndarray:
+def align_z(n: np.ndarray) -> np.ndarray:
     """Rotation whose z axis is n (unit)."""
     z = n / np.linalg.norm(n)
     x = np.cross([0.0, 1.0, 0.0], z)
@@ -177,7 +177,8 @@ def _align_z(n: np.ndarray) -> np.ndarray:
     return np.stack([x, np.cross(z, x), z], 1)
 
 
-def _plane_albedo(rng: np.random.Generator):
+def plane_albedo(rng: np.random.Generator):
+    """A random procedural texture for the support plane."""
     return procedural_texture(list(Texture)[rng.integers(len(Texture))], rng)
 
 

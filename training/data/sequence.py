@@ -41,9 +41,9 @@ from scflow2.geometry.se3 import make_pose, random_rotation, rotation_angle_deg,
 from scflow2.render import Appearance, PreparedMesh, render_scene
 
 from .appearance import background_image, random_appearance, random_light
-from .bop_writer import DEPTH_SCALE_MM, _write_frame
+from .bop_writer import DEPTH_SCALE_MM, write_frame
 from .sample import SampleConfig, random_camera_and_pose
-from .scene import _PLANE, SceneConfig, _align_z, _plane_albedo, augment_rgb, object_hole_box, object_pixels, sensor_depth
+from .scene import PLANE, SceneConfig, align_z, plane_albedo, augment_rgb, object_hole_box, object_pixels, sensor_depth
 
 FRAME_TAG = 314_159  # frame rng = default_rng([seed, stream, FRAME_TAG, i])
 RGB_TAG = 161_803  # the sequence's one RGB jitter: default_rng([seed, stream, RGB_TAG])
@@ -176,7 +176,7 @@ class RgbdSequence:
             T_cam_plane = se3_inverse(self.T_world_cam[i]) @ self._look["T_world_plane"]
             K_s = np.diag([1.0 / PLANE_STRIDE, 1.0 / PLANE_STRIDE, 1.0]) @ self.K  # pixel (j, i) = image pixel (s j, s i)
             size_s = (-(-h // PLANE_STRIDE), -(-w // PLANE_STRIDE))
-            r = render_scene([(_PLANE, T_cam_plane, self._look["plane"])], K_s, size_s, light=self._look["light"], background=0.0)
+            r = render_scene([(PLANE, T_cam_plane, self._look["plane"])], K_s, size_s, light=self._look["light"], background=0.0)
             M = np.array([[1.0 / PLANE_STRIDE, 0, 0], [0, 1.0 / PLANE_STRIDE, 0]])  # image pixel -> strided pixel
             up = lambda a, flag: cv2.warpAffine(a, M, (w, h), flags=flag | cv2.WARP_INVERSE_MAP,  # noqa: E731
                                                 borderMode=cv2.BORDER_REPLICATE)
@@ -354,7 +354,7 @@ def _occluders(rng, profile: MotionProfile, mesh: PreparedMesh, T_cam_obj: np.nd
         if shapes[i] is None:
             out.append(None)
             continue
-        R = _align_z(los[i]) @ so3_exp([0.0, 0.0, tilt if shapes[i] is bar else 0.0])
+        R = align_z(los[i]) @ so3_exp([0.0, 0.0, tilt if shapes[i] is bar else 0.0])
         out.append((shapes[i], make_pose(R, f * los[i] + offsets[i] * R[:, 0])))
     return hidden, tuple(out)
 
@@ -385,7 +385,7 @@ def make_sequence(mesh: PreparedMesh, profile: MotionProfile | str, frames: int 
     T_cam_obj = se3_inverse(T_world_cam) @ T_world_obj
     hidden, occluders = _occluders(rng, profile, mesh, T_cam_obj)
     look = {"object": random_appearance(rng, len(mesh.vertices), own=mesh.appearance), "light": random_light(rng),
-            "plane": Appearance(albedo_fn=_plane_albedo(rng)), "occluder": random_appearance(rng, 8),  # boxes: 8 vertices
+            "plane": Appearance(albedo_fn=plane_albedo(rng)), "occluder": random_appearance(rng, 8),  # boxes: 8 vertices
             "background": background_image(rng, max(size))[:size[0], :size[1]],
             "T_world_plane": _plane_pose(rng, T_world_obj, T_world_cam, mesh), "plane_cache": {},
             "still": bool(np.all(T_world_cam == T_world_cam[0]))}
@@ -405,7 +405,7 @@ def _plane_pose(rng, T_world_obj: np.ndarray, T_world_cam: np.ndarray, mesh: Pre
     if n @ view < 0.3:
         n = view
     depth = ((c - c.mean(0)) @ n).max() + radius + mesh.diameter * rng.uniform(0.05, 1.5)
-    return make_pose(_align_z(n), c.mean(0) + n * depth)
+    return make_pose(align_z(n), c.mean(0) + n * depth)
 
 
 def profile_sources(names: Sequence[str], seed: int = 0, sources=None) -> list:
@@ -435,7 +435,7 @@ def write_sequence(seq: RgbdSequence, out: Path, progress: bool = True) -> dict:
         t0 = time.perf_counter()
         fr = seq.frame(i)
         times.append((time.perf_counter() - t0) * 1e3)
-        _write_frame(out, i, fr)
+        write_frame(out, i, fr)
         cameras[str(i)] = {"cam_K": seq.K.ravel().tolist(), "depth_scale": DEPTH_SCALE_MM}
         gts[str(i)] = [{**pose_to_bop(fr.T_cam_obj), "obj_id": 1}]
         visib.append(round(fr.visib_fract, 4))
