@@ -207,6 +207,17 @@ def test_guard_threshold_comes_from_the_manifest_unless_configured(exported, fra
         (dst / "manifest.json").write_text(json.dumps(man))
         with pytest.raises(ModelLoadError, match="guard_min_confidence"):
             PoseRefiner.from_onnx(dst)
+    # the multi-start's gate likewise: none calibrated -> 1 (no gate); the config's wins; bad values fail
+    assert PoseRefiner.from_onnx(folder).multistart_max_confidence == 1.0
+    man["calibration"] = {"multistart_max_confidence": 0.05}
+    (dst / "manifest.json").write_text(json.dumps(man))
+    assert PoseRefiner.from_onnx(dst).multistart_max_confidence == 0.05
+    assert PoseRefiner.from_onnx(dst, config=RefinerConfig(multistart_max_confidence=0.2)).multistart_max_confidence == 0.2
+    for bad in (1.5, -0.1, "high"):
+        man["calibration"] = {"multistart_max_confidence": bad}
+        (dst / "manifest.json").write_text(json.dumps(man))
+        with pytest.raises(ModelLoadError, match="multistart_max_confidence"):
+            PoseRefiner.from_onnx(dst)
 
 
 def test_model_without_confidence_output_still_loads(exported, frame, tmp_path):

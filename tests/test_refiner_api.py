@@ -262,7 +262,8 @@ def test_multistart_only_replaces_a_pose_with_a_clearly_better_one(frame):
     from scflow2.geometry import perturb_pose
 
     d = scflow2.default_model_dir()
-    make = lambda below: PoseRefiner.from_onnx(d, config=RefinerConfig(multistart_below=below, relocate_below=0.0))  # noqa: E731
+    make = lambda below: PoseRefiner.from_onnx(d, config=RefinerConfig(  # noqa: E731
+        multistart_below=below, multistart_max_confidence=1.0, relocate_below=0.0))
     off, forced = make(0.0), make(1.0)
     for seed in (3, 4):
         T0 = perturb_pose(frame.T_init, 30.0, 0.02, np.random.default_rng(seed))
@@ -299,6 +300,22 @@ def test_multistart_rescues_a_wrong_basin(frame):
     assert all(on_ or not off_ for on_, off_ in zip(ok_on, ok_off)) and any(rescued)
 
 
+def test_multistart_does_not_run_when_the_network_is_confident(frame):
+    """The multi-start's confidence gate: with a bar every network confidence clears (0) it never
+    runs, even when every pose scores below multistart_below (1); with none (1) it runs; by default
+    the gate is the model's calibrated value."""
+    from scflow2.geometry import perturb_pose
+
+    d = scflow2.default_model_dir()
+    T0 = perturb_pose(frame.T_gt, 30.0, 0.02, np.random.default_rng(3))
+    make = lambda gate: PoseRefiner.from_onnx(d, config=RefinerConfig(  # noqa: E731
+        multistart_below=1.0, multistart_max_confidence=gate, relocate_below=0.0))
+    gated, open_ = make(0.0), make(1.0)
+    a, b = (r.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0) for r in (gated, open_))
+    assert a.confidence is not None and "multistart" not in a.timings_ms and b.timings_ms["multistart"] > 0
+    assert PoseRefiner.from_onnx(d).multistart_max_confidence == pytest.approx(gated.manifest.multistart_max_confidence)
+
+
 def test_multistart_runs_after_the_guard_rejected_the_network_pose(frame):
     """A guard that rejects every network pose (confidence threshold 0.999, no depth override):
     the network's pose fails it, the multi-start (made to run: multistart_below 1) still runs from
@@ -308,8 +325,8 @@ def test_multistart_runs_after_the_guard_rejected_the_network_pose(frame):
 
     T0 = perturb_pose(frame.T_gt, 30.0, 0.02, np.random.default_rng(5))
     guard = GuardConfig(min_confidence=0.999, override_score=None)
-    ref = PoseRefiner.from_onnx(scflow2.default_model_dir(), config=RefinerConfig(guard=guard, multistart_below=1.0,
-                                                                                  relocate_below=0.0))
+    ref = PoseRefiner.from_onnx(scflow2.default_model_dir(), config=RefinerConfig(
+        guard=guard, multistart_below=1.0, multistart_max_confidence=1.0, relocate_below=0.0))
     res = ref.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0)
     assert res.timings_ms["multistart"] > 0 and res.status is Status.DIVERGED and "confidence" in res.message
     assert res.chosen in (Source.INITIAL, Source.POLISHED_INITIAL, Source.REGISTERED)

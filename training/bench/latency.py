@@ -162,7 +162,7 @@ def run_case(refiner: PoseRefiner, icp: IcpMethod | None, case: Case, repeats: i
             P = T0
         rec["icp"] = {"ms": (time.perf_counter() - t0) * 1e3, "accuracy": _accuracy(f, P)}
     t0 = time.perf_counter()
-    mesh = fresh_mesh(f.mesh)
+    mesh = refiner.prepare_mesh(fresh_mesh(f.mesh))  # built now (PreparedMesh.warm), not in the first refine
     prepare_ms = (time.perf_counter() - t0) * 1e3
     res1, ms1, rows1 = _timed_refine(refiner, f, mesh, T0, counters)
     rec["first"] = {**_outcome(res1, ms1, rows1), "prepare_ms": prepare_ms}

@@ -130,7 +130,7 @@ def _time_lines(meta: dict, agg: dict) -> list[str]:
              f"wall time {meta['wall_s']:.0f} s; peak memory {meta['peak_rss_mib']:.0f} MiB; "
              f"numpy float32 matmul peak {meta['numpy_peak_gflops']:.1f} GFLOP/s.", "",
              "Warm refine: the wall time of `refine` on a mesh already prepared and refined once. First refine: "
-             "the first `refine` of a newly built `PreparedMesh` (its build, `prepare`, timed apart).", "",
+             "the first `refine` of a newly built `PreparedMesh` (its build and `PoseRefiner.prepare_mesh`, which builds what refine needs, timed apart as `prepare`).", "",
              "## Refine time (ms)", ""]
     lines += _table(["cases", "n", "p50", "p90", "p99", "max", "first p50", "first p90", "first max", "prepare p50"],
                     [[k, str(a["scflow2"]["n"]), *(_f(a["scflow2"][q]) for q in ("p50", "p90", "p99", "max")),

@@ -86,7 +86,8 @@ class RefinerConfig:
     select_by_score: False returns the network's guarded pose alone (no depth stages);
     polish: the depth polish; register_below: registration (nearest-neighbour ICP) of a best
     pose scoring below this (0: off); multistart_below: the network again from turned and
-    shifted starts when the best scores below this (and a multi-start pose must reach it);
+    shifted starts when the best scores below this (and a multi-start pose must reach it), if the
+    network's confidence is below multistart_max_confidence (None: the model's calibrated value);
     turn_below: the turn check about the mesh's principal axis below this score; relocate_below:
     without a mask, look for the object on the depth edges when the best scores below this;
     mask_recentre_below: with a mask, re-centre an initial pose whose silhouette covers less
@@ -103,6 +104,7 @@ class RefinerConfig:
     polish: bool = True
     register_below: float = field(default=0.6, metadata=setting_range(0.0, 1.0, " (score; 0: off)"))
     multistart_below: float = field(default=0.7, metadata=setting_range(0.0, 1.0, " (score; 0: off)"))
+    multistart_max_confidence: float | None = field(default=None, metadata=setting_range(0.0, 1.0, optional=True))
     turn_below: float = field(default=0.9, metadata=setting_range(0.0, 1.0, " (score; 0: off)"))
     relocate_below: float = field(default=0.5, metadata=setting_range(0.0, 1.0, " (score; 0: off)"))
     mask_recentre_below: float = field(default=0.5, metadata=setting_range(0.0, 1.0, " (fraction of the mask; 0: never)"))

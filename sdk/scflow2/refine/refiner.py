@@ -85,6 +85,8 @@ class PoseRefiner:
         self._lock = threading.Lock()
         g = config.guard  # the guard's confidence threshold in use: the config's, else the model's calibrated one
         self.min_confidence = g.min_confidence if g.min_confidence is not None else manifest.guard_min_confidence
+        ms = config.multistart_max_confidence  # likewise the multi-start's confidence gate
+        self.multistart_max_confidence = ms if ms is not None else manifest.multistart_max_confidence
         self.guard = g if config.select_by_score else replace(g, override_score=None)  # network only: no depth override
 
     @classmethod
@@ -96,9 +98,11 @@ class PoseRefiner:
         return cls(folder, Graphs(Path(folder), manifest, providers, threads), manifest, config)
 
     def prepare_mesh(self, mesh, units: str = "m") -> PreparedMesh:
-        """mesh: trimesh.Trimesh | path | PreparedMesh -> PreparedMesh, cached across calls."""
+        """mesh: trimesh.Trimesh | path | PreparedMesh -> PreparedMesh, cached across calls, with
+        everything refine needs built (PreparedMesh.warm): call it before the first refine to keep
+        that one as fast as the next."""
         if isinstance(mesh, PreparedMesh):
-            return mesh
+            return mesh.warm()
         if not isinstance(mesh, (trimesh.Trimesh, str, Path)):
             raise InputError(f"mesh must be a trimesh.Trimesh, a path or a PreparedMesh, got {type(mesh).__name__}.")
         key = id(mesh) if isinstance(mesh, trimesh.Trimesh) else hash((str(mesh), units))
@@ -106,7 +110,7 @@ class PoseRefiner:
             hit = self._meshes.get(key)
             if hit is not None and (hit[0] is None or hit[0]() is mesh):
                 return hit[1]
-        pm = PreparedMesh(mesh, units=units)
+        pm = PreparedMesh(mesh, units=units).warm()
         with self._lock:
             if len(self._meshes) > 64:
                 self._meshes.clear()
@@ -122,7 +126,7 @@ class PoseRefiner:
             return (NetworkStage(net),)
         head = (NetworkStage(net), PolishStage(cfg), RegisterStage(cfg))
         turn = (TurnStage(cfg),) if cfg.turn_below else ()
-        rescues = ((MultiStartStage(net, self.judge),) if cfg.multistart_below else ()) + turn
+        rescues = ((MultiStartStage(net, self.judge, self.multistart_max_confidence),) if cfg.multistart_below else ()) + turn
         relocate = (RelocateStage(cfg, n_iter, head + turn, self.run_stages, m.crop_size, m.stride),) if cfg.relocate_below else ()
         return head + rescues + relocate
 

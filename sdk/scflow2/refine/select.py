@@ -76,6 +76,10 @@ class Selection:
         """The guard's reason for the network's own pose ("" when it passed or did not run)."""
         return next((c.rejected for c in self.pool if c.source is Source.NETWORK), "")
 
+    def network_confidence(self) -> float | None:
+        """The network's confidence in its own pose (None when it did not run or has none)."""
+        return next((c.confidence for c in self.pool if c.source is Source.NETWORK), None)
+
     def status(self, rule: SelectionRule) -> Status:
         if self.network_rejected() and self.best.source in (Source.INITIAL, Source.POLISHED_INITIAL, Source.REGISTERED):
             return Status.DIVERGED

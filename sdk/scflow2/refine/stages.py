@@ -157,15 +157,18 @@ class MultiStartStage:
     """The network again from the incumbent rotated -/+ 30 deg about each camera axis and shifted
     -/+ 0.5 diameters across the view (all starts of all objects batched); the best end that
     passes the guard is polished (and registered if it still scores low). Runs when the best
-    scores below multistart_below, which a multi-start pose must then reach."""
+    scores below multistart_below, which a multi-start pose must then reach, and the network's
+    confidence is below multistart_max_confidence (the model's calibrated value by default)."""
 
     name, rescue, cost_ms = "multistart", True, 300
 
-    def __init__(self, net: Network, judge: Judge):
-        self.net, self.judge, self.cfg = net, judge, net.cfg
+    def __init__(self, net: Network, judge: Judge, max_confidence: float = 1.0):
+        self.net, self.judge, self.cfg, self.max_confidence = net, judge, net.cfg, max_confidence
 
     def applies(self, ctx, sel):
-        return self.net.n_iter > 0 and sel.best.score < self.cfg.multistart_below
+        conf = sel.network_confidence()  # a network this confident has found its basin
+        return (self.net.n_iter > 0 and sel.best.score < self.cfg.multistart_below
+                and (conf is None or conf < self.max_confidence))
 
     def run(self, ctxs, sels):
         starts = [(k, H) for k, (ctx, sel) in enumerate(zip(ctxs, sels))
@@ -190,9 +193,10 @@ class MultiStartStage:
 
 
 class TurnStage:
-    """The incumbent turned -/+ 30 deg about the mesh's principal axis and polished: mends the
-    turns about a near-symmetry axis that the network and the polish leave. Not after a
-    diverged network pose."""
+    """The incumbent turned -/+ 30 deg about the mesh's principal axis, each given the input's
+    cheaper polish; the better one, when it scores within the margin of the incumbent, is polished
+    fully: mends the turns about a near-symmetry axis that the network and the polish leave. Not
+    after a diverged network pose."""
 
     name, rescue, cost_ms = "turn", True, 25
 
@@ -204,12 +208,17 @@ class TurnStage:
                 and sel.status(self.cfg.selection) is not Status.DIVERGED)
 
     def run(self, ctxs, sels):
-        out = []
-        for ctx, sel in zip(ctxs, sels):
-            turned = turned_poses(sel.best.pose, *ctx.mesh.principal_axis, TURN_DEG)
-            out.append([Candidate(c.pose, Source.TURNED) for T in turned
-                        for c in _polish(ctx, Candidate(T, Source.TURNED), POLISH, Source.TURNED)])
-        return out
+        return [self.run_one(ctx, sel) for ctx, sel in zip(ctxs, sels)]
+
+    def run_one(self, ctx: Context, sel: Selection) -> list[Candidate]:
+        turned = turned_poses(sel.best.pose, *ctx.mesh.principal_axis, TURN_DEG)
+        screened = [ctx.score(Candidate(c.pose, Source.TURNED)) for T in turned
+                    for c in _polish(ctx, Candidate(T, Source.TURNED), INITIAL_POLISH, Source.TURNED)]
+        top = max(screened, key=lambda c: c.score, default=None)
+        if top is None or top.score < sel.best.score - self.cfg.selection.margin:
+            return []
+        full = _polish(ctx, top, POLISH, Source.TURNED)
+        return [Candidate(full[0].pose, Source.TURNED)] if full else [top]
 
 
 class RelocateStage:

@@ -145,6 +145,20 @@ class PreparedMesh:
         if diameter is not None:
             self.__dict__["diameter"] = float(diameter)  # pre-fills the cached_property
 
+    def warm(self) -> "PreparedMesh":
+        """Build now what is otherwise built on first use (the BVH, the centred copy and its BVH,
+        sample points, principal axis, diameter...), so that the first refine costs what later
+        ones do. Returns self."""
+        todo = [self]
+        while todo:
+            m = todo.pop()
+            for name, attr in vars(PreparedMesh).items():
+                if isinstance(attr, cached_property):
+                    getattr(m, name)
+            if m.centred[0] is not m:
+                todo.append(m.centred[0])
+        return self
+
     @property
     def trimesh(self) -> trimesh.Trimesh:
         """The geometry as a trimesh (metres, no visuals)."""
@@ -225,13 +239,15 @@ class PreparedMesh:
     def diameter(self) -> float:
         """Max distance between two vertices, metres (over the convex hull's vertices)."""
         try:
-            pts = self._trimesh.convex_hull.vertices
+            pts = np.asarray(self._trimesh.convex_hull.vertices, dtype=np.float64)
         except Exception:  # degenerate (planar) meshes have no 3-D hull
             pts = self.vertices
         if len(pts) > 1500:  # bounded memory/time; the max pair is found to ~0.1 % in practice
             pts = pts[np.random.default_rng(0).choice(len(pts), 1500, replace=False)]
-        d2 = ((pts[:, None, :] - pts[None, :, :]) ** 2).sum(-1)
-        return float(np.sqrt(d2.max()))
+        sq, d2 = (pts * pts).sum(1), 0.0
+        for i in range(0, len(pts), 256):  # |a|^2 + |b|^2 - 2 a.b in row blocks that stay in cache
+            d2 = max(d2, float((sq[i:i + 256, None] + sq[None, :] - 2 * pts[i:i + 256] @ pts.T).max()))
+        return float(np.sqrt(max(d2, 0.0)))
 
 
 def as_prepared(mesh, name: str = "mesh") -> PreparedMesh:
