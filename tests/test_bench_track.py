@@ -39,6 +39,10 @@ def test_metrics_of_a_hand_made_trajectory():
     assert m["frames_to_relock"] == 3  # frame 14, the third after the stretch
     assert m["confident_wrong_hidden"] == 1 and m["tracking_hidden"] == 1  # frame 8
     assert m["wrong_tracking_frames"] == 1  # frame 13
+    assert "share_good_adds" not in m
+    # the ADD-S share: the shape's fit, here right on every visible frame but 12
+    adds = np.where(np.arange(20) == 12, 0.03, 0.001)
+    assert track.sequence_metrics(add, D, hidden, status, ms, edge=5, adds_m=adds)["share_good_adds"] == pytest.approx(15 / 16)
 
 
 def test_metrics_without_a_status_and_lost_before_the_stretch():

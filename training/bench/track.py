@@ -60,10 +60,12 @@ def _first(flags: np.ndarray, start: int, stop: int) -> int | None:
 
 
 def sequence_metrics(add_s_m: np.ndarray, diameter: float, hidden: np.ndarray, status: Sequence[str] | None = None,
-                     ms: np.ndarray | None = None, edge: int = EDGE_FRAMES) -> dict:
+                     ms: np.ndarray | None = None, edge: int = EDGE_FRAMES, adds_m: np.ndarray | None = None) -> dict:
     """add_s_m: (N,) ADD(-S) per frame, metres; hidden: (N,) bool, the object fully hidden;
     status: (N,) TrackStatus values (None: every frame tracking, as ICP); ms: (N,) update
-    times (frame 0 reported apart) -> the sequence's metrics (shares in [0, 1], mm, ms, frames).
+    times (frame 0 reported apart); adds_m: (N,) ADD-S whatever the mesh's symmetries (the
+    shape's fit, blind to a turn the view cannot show) -> the sequence's metrics (shares in
+    [0, 1], mm, ms, frames).
 
     frames_to_lost: k >= 1 when the k-th hidden frame is the first LOST (0: LOST already on
     the frame before the hidden stretch; None: not LOST while hidden); frames_to_untracked:
@@ -83,6 +85,8 @@ def sequence_metrics(add_s_m: np.ndarray, diameter: float, hidden: np.ndarray, s
            "first_add_s_mm": float(first.mean() * 1e3) if len(first) else None,
            "last_add_s_mm": float(last.mean() * 1e3) if len(last) else None,
            "wrong_tracking_frames": int((tracking & ~good & seen).sum())}
+    if adds_m is not None and seen.any():
+        out["share_good_adds"] = float((np.asarray(adds_m, np.float64) < ADD_THRESHOLD * diameter)[seen].mean())
     out["drift_mm"] = out["last_add_s_mm"] - out["first_add_s_mm"] if len(first) and len(last) else None
     if ms is not None and n:
         ms = np.asarray(ms, np.float64)
@@ -128,9 +132,9 @@ def run_sequence(seq: RgbdSequence, src: MeshSource, refiner: PoseRefiner, confi
     "render_ms", "visib"}."""
     T0 = initial_pose(seq, seed)
     tracker = PoseTracker(refiner, seq.mesh, seq.K, T0, config)
-    T_icp, out = T0.copy(), {"render_ms": [], "visib": [], "scflow2": {"add_s_mm": [], "status": [], "score": [], "ms": []}}
+    T_icp, out = T0.copy(), {"render_ms": [], "visib": [], "scflow2": {"add_s_mm": [], "adds_mm": [], "status": [], "score": [], "ms": []}}
     if icp is not None:
-        out["icp"] = {"add_s_mm": [], "ms": [], "failed": 0}
+        out["icp"] = {"add_s_mm": [], "adds_mm": [], "ms": [], "failed": 0}
     t_render = time.perf_counter()
     for fr in seq:
         out["render_ms"].append(round((time.perf_counter() - t_render) * 1e3, 1))
@@ -140,6 +144,7 @@ def run_sequence(seq: RgbdSequence, src: MeshSource, refiner: PoseRefiner, confi
         ms = (time.perf_counter() - t0) * 1e3
         rec = out["scflow2"]
         rec["add_s_mm"].append(round(frame_add_s_m(src, res.pose, fr.T_cam_obj) * 1e3, 3))
+        rec["adds_mm"].append(round(adds(src.points, res.pose, fr.T_cam_obj) * 1e3, 3))
         rec["status"].append(res.status.value)
         rec["score"].append(round(float(res.score), 4))
         rec["ms"].append(round(ms, 2))
@@ -152,6 +157,7 @@ def run_sequence(seq: RgbdSequence, src: MeshSource, refiner: PoseRefiner, confi
                 out["icp"]["failed"] += 1
             out["icp"]["ms"].append(round((time.perf_counter() - t0) * 1e3, 2))
             out["icp"]["add_s_mm"].append(round(frame_add_s_m(src, T_icp, fr.T_cam_obj) * 1e3, 3))
+            out["icp"]["adds_mm"].append(round(adds(src.points, T_icp, fr.T_cam_obj) * 1e3, 3))
         if bar is not None:
             bar.update(1)
         t_render = time.perf_counter()
@@ -164,7 +170,8 @@ def summarise(seq: RgbdSequence, runs: dict) -> dict:
     for m in METHODS:
         if m in runs:
             r = runs[m]
-            out[m] = sequence_metrics(np.asarray(r["add_s_mm"]) / 1e3, seq.mesh.diameter, seq.hidden, r.get("status"), r["ms"])
+            out[m] = sequence_metrics(np.asarray(r["add_s_mm"]) / 1e3, seq.mesh.diameter, seq.hidden, r.get("status"), r["ms"],
+                                      adds_m=np.asarray(r["adds_mm"]) / 1e3 if "adds_mm" in r else None)
     return out
 
 
@@ -218,13 +225,14 @@ def _method_table(data: dict, method: str) -> list[str]:
         if method not in res:
             continue
         m = res[method]
-        rows.append([name, _pct(m["share_good"]), _pct(m["share_good_tracking"]) if method == "scflow2" else "-",
+        rows.append([name, _pct(m["share_good"]), _pct(m.get("share_good_adds")),
+                     _pct(m["share_good_tracking"]) if method == "scflow2" else "-",
                      _num(m["median_add_s_mm"], 1), _num(m["first_add_s_mm"], 1), _num(m["last_add_s_mm"], 1),
                      _num(m["drift_mm"], 2), _num(m["median_ms"], 1), _num(m["p99_ms"], 1), _num(m["first_ms"], 0),
                      _num(m.get("frames_to_lost"), 0) if "hidden_frames" in m and method == "scflow2" else "-",
                      _num(m.get("frames_to_relock"), 0) if "hidden_frames" in m else "-",
                      str(m["confident_wrong_hidden"]) if "hidden_frames" in m else "-", str(m["wrong_tracking_frames"])])
-    return _table(["sequence", "good", "good & tracking", "median ADD(-S) mm", "first-50 mm", "last-50 mm", "drift mm",
+    return _table(["sequence", "good", "good by ADD-S", "good & tracking", "median ADD(-S) mm", "first-50 mm", "last-50 mm", "drift mm",
                    "median ms", "p99 ms", "frame-0 ms", "to lost", "to re-lock", "confident wrong (hidden)",
                    "tracking but wrong (visible)"], rows)
 
@@ -240,7 +248,9 @@ def write_markdown(out: Path, data: dict) -> str:
              f"{meta['load_end']:.1f} at the end (other processes share the cores: times are noisy above 1 a core); "
              f"wall time {meta['wall_s']:.0f} s; peak memory {meta['peak_rss_mib']:.0f} MiB.", "",
              f"good: ADD(-S) < {ADD_THRESHOLD} d (ADD-S for symmetric meshes), over the frames where the object is not fully "
-             f"hidden; drift: mean ADD(-S) of the last {EDGE_FRAMES} frames minus the first {EDGE_FRAMES}'s; times: the "
+             f"hidden; good by ADD-S: the same with ADD-S for every mesh (the shape's fit: blind to a turn about an axis "
+             "the view cannot show, such as a mug's with its handle out of sight); "
+             f"drift: mean ADD(-S) of the last {EDGE_FRAMES} frames minus the first {EDGE_FRAMES}'s; times: the "
              "update's wall time, frame 0 (which prepares the mesh) apart; to lost: the k-th hidden frame is the first LOST; "
              "to re-lock: the k-th frame after the hidden stretch is the first good and TRACKING one; confident wrong: "
              "TRACKING with ADD(-S) >= 0.1 d on a hidden frame. ICP has no status (every frame counts as tracking).", "", "## Targets", ""]
