@@ -32,14 +32,14 @@ def _ungated(model: str, config: RefinerConfig) -> PoseRefiner:
     return PoseRefiner.from_onnx(model, config=replace(config, multistart_max_confidence=1.0))
 
 
-def synthetic_cases(model: str, n: int, seed: int) -> list[dict]:
-    """Noise levels 20 and 50 and paper jitter on n frames of `seed`: per case the network's
+def synthetic_cases(model: str, n: int, seed: int, levels=LEVELS) -> list[dict]:
+    """Noise levels (default 20 and 50) and paper jitter on n frames of `seed`: per case the network's
     confidence and whether the rescue ran, was returned and mended the pose (ADD(-S) < 0.1 d only
     with it) or made it worse (MSSD grew by more than DEGRADED_MARGIN d)."""
     on, off = _ungated(model, RefinerConfig()), _ungated(model, RefinerConfig(multistart_below=0))
     frames = make_frames(zoo_sources(registry_cache=None), n, seed, progress=False)
     cases = []
-    starts = [(f"L{L}", initial_poses(frames, L, seed)) for L in LEVELS] + [("paper", [paper_jitter_pose(f, seed) for f in frames])]
+    starts = [(f"L{L}", initial_poses(frames, L, seed)) for L in levels] + [("paper", [paper_jitter_pose(f, seed) for f in frames])]
     for label, T0s in starts:
         for f, T0 in zip(frames, T0s):
             a, b = off.refine(f.rgb, f.depth, f.K, f.mesh, T0), on.refine(f.rgb, f.depth, f.K, f.mesh, T0)
@@ -85,10 +85,11 @@ def main(argv=None) -> None:
     p.add_argument("model")
     p.add_argument("n", type=int, nargs="?", default=32)
     p.add_argument("--seed", type=int, default=0, help="frames and starts (0: the tuning seed)")
+    p.add_argument("--levels", type=int, nargs="+", default=list(LEVELS), help="noise levels (deg = mm)")
     p.add_argument("--bop", nargs=2, type=Path, metavar=("DATASET", "RESULTS_CSV"), default=None)
     p.add_argument("--write", type=float, default=None, help="store this threshold in the model's manifest")
     args = p.parse_args(argv)
-    cases = synthetic_cases(args.model, args.n, args.seed)
+    cases = synthetic_cases(args.model, args.n, args.seed, args.levels)
     for c in cases:
         print(f"{c['case']:10s} confidence {_fmt(c['confidence'])}  returned {c['returned']!s:5s} mended {c['mended']!s:5s} "
               f"worse {c['worse']!s:5s} {c['ms_without']:.0f} -> {c['ms_with']:.0f} ms")

@@ -193,10 +193,11 @@ class MultiStartStage:
 
 
 class TurnStage:
-    """The incumbent turned -/+ 30 deg about the mesh's principal axis, each given the input's
-    cheaper polish; the better one, when it scores within the margin of the incumbent, is polished
-    fully: mends the turns about a near-symmetry axis that the network and the polish leave. Not
-    after a diverged network pose."""
+    """The incumbent turned -/+ 30 deg about the mesh's principal axis: mends the turns about a
+    near-symmetry axis that the network and the polish leave. Each turned pose gets the input's
+    cheap polish first; the one that then scores better, if within the margin of the incumbent,
+    is polished fully from its turned start (the check's own proposal). Not after a diverged
+    network pose."""
 
     name, rescue, cost_ms = "turn", True, 25
 
@@ -212,13 +213,12 @@ class TurnStage:
 
     def run_one(self, ctx: Context, sel: Selection) -> list[Candidate]:
         turned = turned_poses(sel.best.pose, *ctx.mesh.principal_axis, TURN_DEG)
-        screened = [ctx.score(Candidate(c.pose, Source.TURNED)) for T in turned
+        screened = [(ctx.score(Candidate(c.pose, Source.TURNED)).score, k) for k, T in enumerate(turned)
                     for c in _polish(ctx, Candidate(T, Source.TURNED), INITIAL_POLISH, Source.TURNED)]
-        top = max(screened, key=lambda c: c.score, default=None)
-        if top is None or top.score < sel.best.score - self.cfg.selection.margin:
+        if not screened or max(screened)[0] < sel.best.score - self.cfg.selection.margin:
             return []
-        full = _polish(ctx, top, POLISH, Source.TURNED)
-        return [Candidate(full[0].pose, Source.TURNED)] if full else [top]
+        T = turned[max(screened)[1]]
+        return [Candidate(c.pose, Source.TURNED) for c in _polish(ctx, Candidate(T, Source.TURNED), POLISH, Source.TURNED)]
 
 
 class RelocateStage:
