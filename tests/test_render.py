@@ -179,3 +179,20 @@ def test_bad_render_arguments_raise(box_mesh, K, T, size, match):
     with pytest.raises(InputError, match=match):
         render(box_mesh, K, T, size)
     assert issubclass(InputError, ValueError)
+
+
+def test_prepared_mesh_warm_builds_what_refine_uses_and_the_exact_diameter():
+    """warm() builds the BVH, the centred copy and its BVH and every other lazy property (a second
+    call builds nothing); the diameter is the largest vertex distance of the hull (brute force)."""
+    m = trimesh.creation.icosphere(3)
+    m.apply_scale([0.05, 0.03, 0.02])
+    m.apply_translation([0.1, 0.0, 0.0])
+    pm = PreparedMesh(m)
+    assert "embree" not in vars(pm)
+    assert pm.warm() is pm
+    centred = pm.centred[0]
+    assert centred is not pm and {"embree", "principal_axis", "sample_points", "diameter"} <= set(vars(centred))
+    assert {"embree", "principal_axis", "sample_points", "bbox_corners"} <= set(vars(pm))
+    v = np.asarray(m.convex_hull.vertices)
+    brute = np.sqrt(((v[:, None] - v[None]) ** 2).sum(-1).max())
+    assert pm.diameter == pytest.approx(brute, rel=1e-12) and pm.diameter == pytest.approx(0.1, rel=1e-3)

@@ -193,11 +193,9 @@ class MultiStartStage:
 
 
 class TurnStage:
-    """The incumbent turned -/+ 30 deg about the mesh's principal axis: mends the turns about a
-    near-symmetry axis that the network and the polish leave. Each turned pose gets the input's
-    cheap polish first; the one that then scores better, if within the margin of the incumbent,
-    is polished fully from its turned start (the check's own proposal). Not after a diverged
-    network pose."""
+    """The incumbent turned -/+ 30 deg about the mesh's principal axis and polished: mends the
+    turns about a near-symmetry axis that the network and the polish leave. Not after a
+    diverged network pose."""
 
     name, rescue, cost_ms = "turn", True, 25
 
@@ -209,16 +207,12 @@ class TurnStage:
                 and sel.status(self.cfg.selection) is not Status.DIVERGED)
 
     def run(self, ctxs, sels):
-        return [self.run_one(ctx, sel) for ctx, sel in zip(ctxs, sels)]
-
-    def run_one(self, ctx: Context, sel: Selection) -> list[Candidate]:
-        turned = turned_poses(sel.best.pose, *ctx.mesh.principal_axis, TURN_DEG)
-        screened = [(ctx.score(Candidate(c.pose, Source.TURNED)).score, k) for k, T in enumerate(turned)
-                    for c in _polish(ctx, Candidate(T, Source.TURNED), INITIAL_POLISH, Source.TURNED)]
-        if not screened or max(screened)[0] < sel.best.score - self.cfg.selection.margin:
-            return []
-        T = turned[max(screened)[1]]
-        return [Candidate(c.pose, Source.TURNED) for c in _polish(ctx, Candidate(T, Source.TURNED), POLISH, Source.TURNED)]
+        out = []
+        for ctx, sel in zip(ctxs, sels):
+            turned = turned_poses(sel.best.pose, *ctx.mesh.principal_axis, TURN_DEG)
+            out.append([Candidate(c.pose, Source.TURNED) for T in turned
+                        for c in _polish(ctx, Candidate(T, Source.TURNED), POLISH, Source.TURNED)])
+        return out
 
 
 class RelocateStage:
