@@ -17,7 +17,7 @@ from .graphs import Graphs
 from .induced_flow import pose_induced_flow, reference_projection
 from .pose_update import compose_pose, relative_field
 
-CONVERGED_MOVE = 0.02  # stop iterating once no object point moved more than this x the diameter (DECISIONS.md)
+CONVERGED_MOVE = 0.01  # stop iterating once no object point moved more than this x the diameter (DECISIONS.md)
 
 
 @dataclass
