@@ -91,12 +91,12 @@ def load_manifest(folder: Path) -> Manifest:
         if key in norm and abs(float(norm[key]) - ours) > 1e-9:
             raise ModelLoadError(f"{path}: normalisation {key} = {norm[key]} but this SDK uses {ours}; "
                                  "use the scflow2 version the model was exported with.")
-    for key, default, top, study in (("guard_min_confidence", 0.0, 1.0, "confidence_study.py"),
-                                     ("multistart_max_confidence", 1.0, 1.0 + 1e-12, "multistart_study.py")):
+    for key, default, upper, study in (("guard_min_confidence", 0.0, "1)", "confidence_study.py"),
+                                       ("multistart_max_confidence", 1.0, "1]", "multistart_study.py")):
         th = m.calibration.get(key, default)
-        if not isinstance(th, (int, float)) or not 0.0 <= th < top:
-            raise ModelLoadError(f"{path}: calibration.{key} must be a number in [0, {'1]' if top > 1 else '1)'}, "
-                                 f"got {th!r}; recalibrate (python benchmarks/{study} MODEL N --write T).")
+        if not isinstance(th, (int, float)) or not (0.0 <= th < 1.0 or (upper == "1]" and th == 1.0)):
+            raise ModelLoadError(f"{path}: calibration.{key} must be a number in [0, {upper}, got {th!r}; "
+                                 f"recalibrate (python benchmarks/{study} MODEL N --write T).")
     if m.crop_size % m.stride or m.crop_size // m.stride != m.grid:
         raise ModelLoadError(f"{path}: crop_size {m.crop_size}, stride {m.stride} and grid {m.grid} disagree.")
     return m
