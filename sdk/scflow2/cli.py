@@ -78,7 +78,7 @@ def _refine_inputs(args):
     """The refine command's files -> (rgb, depth metres, Camera, PreparedMesh, PoseInput, mask)."""
     import cv2
 
-    from .cli_files import depth_in_metres, read_camera, read_image, read_pose
+    from .cli_files import depth_scale, read_camera, read_image, read_pose, read_rgbd
     from .render import PreparedMesh
 
     if args.old_depth_scale is not None:
@@ -86,19 +86,13 @@ def _refine_inputs(args):
                             f"BOP defines it: --depth-scale {args.old_depth_scale:g} is --depth-scale-mm "
                             f"{args.old_depth_scale * 1000:g}.")
     camera = read_camera(args.K, "--K", im_id=args.im_id)
-    scale_mm, source = args.depth_scale_mm, "--depth-scale-mm"
-    if scale_mm is None:
-        scale_mm, source = (camera.depth_scale_mm, "the camera file's depth_scale") if camera.depth_scale_mm else (1.0, "default")
-    if scale_mm <= 0:
-        raise CliInputError(f"--depth-scale-mm must be positive (mm per depth unit), got {scale_mm:g}.")
+    scale_mm, source = depth_scale(args.depth_scale_mm, camera)
     pose = read_pose(args.pose, "--pose", args.pose_units, im_id=args.im_id, obj_id=args.obj_id, index=args.pose_index)
-    rgb = cv2.cvtColor(read_image(args.rgb, "--rgb", cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
-    depth = depth_in_metres(read_image(args.depth, "--depth", cv2.IMREAD_UNCHANGED), scale_mm, source)
+    rgb, depth = read_rgbd(args.rgb, args.depth, (scale_mm, source))
     mask = None if args.mask is None else read_image(args.mask, "--mask", cv2.IMREAD_GRAYSCALE)
-    for flag, img in (("--depth", depth), ("--mask", mask)):
-        if img is not None and img.shape[:2] != rgb.shape[:2]:
-            raise CliInputError(f"{flag} is {img.shape[1]}x{img.shape[0]} but --rgb is {rgb.shape[1]}x{rgb.shape[0]}; "
-                                "pass an image registered to the colour image.")
+    if mask is not None and mask.shape[:2] != rgb.shape[:2]:
+        raise CliInputError(f"--mask is {mask.shape[1]}x{mask.shape[0]} but --rgb is {rgb.shape[1]}x{rgb.shape[0]}; "
+                            "pass an image registered to the colour image.")
     try:
         mesh = PreparedMesh(args.mesh, units=args.mesh_units)
     except InputError as exc:

@@ -231,6 +231,31 @@ def read_image(path: str, flag: str, flags: int):
     return img
 
 
+def depth_scale(flag_mm: float | None, camera: Camera) -> tuple[float, str]:
+    """mm per depth-PNG unit and where it came from: --depth-scale-mm, else the camera file's
+    depth_scale, else 1."""
+    if flag_mm is not None:
+        scale = (flag_mm, "--depth-scale-mm")
+    elif camera.depth_scale_mm:
+        scale = (camera.depth_scale_mm, "the camera file's depth_scale")
+    else:
+        scale = (1.0, "default")
+    if scale[0] <= 0:
+        raise CliInputError(f"--depth-scale-mm must be positive (mm per depth unit), got {scale[0]:g}.")
+    return scale
+
+
+def read_rgbd(rgb_path: str, depth_path: str, scale: tuple[float, str], rgb_flag: str = "--rgb",
+              depth_flag: str = "--depth") -> tuple[np.ndarray, np.ndarray]:
+    """An RGB image and its registered depth PNG -> ((H, W, 3) uint8 RGB, (H, W) float32 metres)."""
+    rgb = cv2.cvtColor(read_image(rgb_path, rgb_flag, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    depth = depth_in_metres(read_image(depth_path, depth_flag, cv2.IMREAD_UNCHANGED), *scale)
+    if depth.shape != rgb.shape[:2]:
+        raise CliInputError(f"{depth_flag} is {depth.shape[1]}x{depth.shape[0]} but {rgb_flag} is {rgb.shape[1]}x"
+                            f"{rgb.shape[0]}; pass an image registered to the colour image.")
+    return rgb, depth
+
+
 def depth_in_metres(raw: np.ndarray, scale_mm: float, source: str) -> np.ndarray:
     """raw: (H, W) depth-PNG values; scale_mm: mm per unit -> (H, W) float32 metres, checked."""
     if raw.ndim != 2:

@@ -16,9 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .cli_files import (
-    CliInputError, is_scene_file, depth_in_metres, load_value, read_camera, read_image, read_pose,
-)
+from .cli_files import CliInputError, depth_scale, is_scene_file, load_value, read_camera, read_pose, read_rgbd
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 VIDEO_FPS = 30
@@ -104,29 +102,13 @@ class _Cameras:
         self.text, self.scale_flag = text, scale_flag
         self.per_image = is_scene_file(load_value(text, "--K"))
         self.first = read_camera(text, "--K", im_id=first_id)
-        if scale_flag is not None and scale_flag <= 0:
-            raise CliInputError(f"--depth-scale-mm must be positive (mm per depth unit), got {scale_flag:g}.")
+        depth_scale(scale_flag, self.first)  # a bad --depth-scale-mm fails before any frame
 
     def scale(self, im_id: int) -> tuple[float, str]:
-        if self.scale_flag is not None:
-            return self.scale_flag, "--depth-scale-mm"
-        cam = read_camera(self.text, "--K", im_id=im_id) if self.per_image else self.first
+        cam = read_camera(self.text, "--K", im_id=im_id) if self.per_image and self.scale_flag is None else self.first
         if not np.allclose(cam.K, self.first.K):
             raise CliInputError(f"--K: cam_K of image {im_id} differs from the first frame's; a track needs one camera.")
-        if cam.depth_scale_mm is None:
-            return 1.0, "default"
-        return cam.depth_scale_mm, "the camera file's depth_scale"
-
-
-def _frame(rgb_path: Path, depth_path: Path, scale: tuple[float, str]):
-    import cv2
-
-    rgb = cv2.cvtColor(read_image(str(rgb_path), "--frames", cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
-    depth = depth_in_metres(read_image(str(depth_path), "--frames", cv2.IMREAD_UNCHANGED), *scale)
-    if depth.shape != rgb.shape[:2]:
-        raise CliInputError(f"--frames: {depth_path.name} is {depth.shape[1]}x{depth.shape[0]} but {rgb_path.name} is "
-                            f"{rgb.shape[1]}x{rgb.shape[0]}; depth must be registered to the colour image.")
-    return rgb, depth
+        return depth_scale(self.scale_flag, cam)
 
 
 def frame_record(im_id: int, res) -> dict:
@@ -176,7 +158,8 @@ def cmd_track(args) -> int:
                                                        disable=None) as bar:
         try:
             for im_id, rgb_path, depth_path in bar:
-                rgb, depth = _frame(rgb_path, depth_path, cams.scale(im_id))
+                rgb, depth = read_rgbd(str(rgb_path), str(depth_path), cams.scale(im_id), f"--frames {rgb_path.name}",
+                                       f"--frames depth/{depth_path.name}")
                 res = tracker.update(rgb, depth)
                 lines.write(json.dumps(frame_record(im_id, res)) + "\n")
                 lines.flush()
