@@ -43,6 +43,12 @@ def test_metrics_of_a_hand_made_trajectory():
     # the ADD-S share: the shape's fit, here right on every visible frame but 12
     adds = np.where(np.arange(20) == 12, 0.03, 0.001)
     assert track.sequence_metrics(add, D, hidden, status, ms, edge=5, adds_m=adds)["share_good_adds"] == pytest.approx(15 / 16)
+    # weak directions flagged on frames 13-15: frame 13, tracking and wrong, is then not "wrong, unflagged"
+    weak = np.where((np.arange(20) >= 13) & (np.arange(20) <= 15), 1, 0)
+    assert "share_flagged" not in m
+    flagged = track.sequence_metrics(add, D, hidden, status, ms, edge=5, weak_dofs=weak)
+    assert flagged["share_flagged"] == pytest.approx(3 / 16) and flagged["wrong_unflagged"] == 0
+    assert track.sequence_metrics(add, D, hidden, status, ms, edge=5, weak_dofs=np.zeros(20))["wrong_unflagged"] == 1
 
 
 def test_metrics_without_a_status_and_lost_before_the_stretch():

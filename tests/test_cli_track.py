@@ -47,7 +47,7 @@ def test_track_writes_poses_and_video(frames_dir, tmp_path, capsys):
     assert [r["im_id"] for r in lines] == [1, 3, 5]
     mesh = bundled_mesh()
     for r in lines:
-        assert r["status"] == "tracking" and r["message"] == "" and 0.5 <= r["score"] <= 1 and r["ms"] > 0
+        assert r["status"] == "tracking" and r["message"] == "" and r["weak_dofs"] == 0 and 0.5 <= r["score"] <= 1 and r["ms"] > 0
         T = np.array(r["T_cam_obj"])
         np.testing.assert_allclose(T[:3, 3] * 1000, r["cam_t_m2c"], atol=1e-9)  # the BOP fields: mm, row-major R
         np.testing.assert_allclose(T[:3, :3].ravel(), r["cam_R_m2c"], atol=1e-12)

@@ -12,6 +12,7 @@ from scflow2 import (
 )
 from scflow2.demo import DEMO_K, bundled_mesh, pose_errors
 from scflow2.geometry.se3 import make_pose, se3_exp, se3_log, so3_exp
+from scflow2.metrics import adds
 from scflow2.render import Appearance, Light, PreparedMesh, render_scene
 from scflow2.track import _Track
 
@@ -201,6 +202,21 @@ def test_tracker_settings_become_a_refiner_config():
     assert (kept.relocate_below, kept.multistart_below) == (base.relocate_below, base.multistart_below)
 
 
+def test_the_network_runs_only_where_the_polished_prediction_scores_low(refiner, mesh, sequence):
+    """One refine per frame: the prediction polished, the network only below network_below (all
+    from the one crop made at the start), then the best pose's polish."""
+    multi = MultiObjectTracker(refiner, K_QVGA, {}, TrackerConfig())
+    assert [s.name for s in multi._refiner.stages(2, {})] == ["polish", "network", "polish", "register"]
+    every = MultiObjectTracker(refiner, K_QVGA, {}, TrackerConfig(network_below=0.0))
+    assert [s.name for s in every._refiner.stages(2, {})] == ["network", "polish", "register"]
+    for below, runs in ((1.0, True), (0.01, False)):
+        tracker = PoseTracker(refiner, mesh, K_QVGA, sequence[0][2], TrackerConfig(network_below=below))
+        for rgb, depth, T in sequence[:3]:
+            res = tracker.update(rgb, depth)
+            assert ("network" in res.refine.timings_ms) is runs and res.status is TrackStatus.TRACKING
+            assert pose_errors(mesh, res.pose, T)["add_mm"] < 3.0
+
+
 @pytest.mark.parametrize("kw, match", [({"damping": 1.5}, "damping"), ({"lost_after": 0}, "lost_after"),
                                        ({"iterations": -1}, "iterations"), ({"min_score": float("nan")}, "min_score"),
                                        ({"network_below": 2.0}, "network_below"), ({"budget_ms": 0.0}, "budget_ms"),
@@ -237,3 +253,17 @@ def test_input_errors(refiner, mesh, sequence):
         tracker.update(np.zeros((480, 640, 3), np.uint8), np.zeros((480, 640), np.float32))
     with pytest.raises(InputError, match="rigid"):
         tracker.reset(np.diag([2.0, 1.0, 1.0, 1.0]) + make_pose(np.eye(3), [0, 0, 0.5]) - np.eye(4))
+
+
+def test_a_turn_the_depth_cannot_see_is_reported(refiner, table):
+    """A cylinder turning about its own axis: the depth cannot observe that turn, so a TRACKING
+    frame says so (weak_dofs, message) while the shape stays tracked."""
+    cyl = PreparedMesh(trimesh.creation.cylinder(radius=0.04, height=0.12, sections=64))
+    axis_cam = make_pose(so3_exp([1.2, 0.0, 0.0]), [0.0, 0.0, 0.6])
+    poses = [axis_cam @ make_pose(so3_exp([0, 0, np.radians(4.0 * k)]), [0, 0, 0]) for k in range(3)]
+    tracker = PoseTracker(refiner, cyl, K_QVGA, poses[0])
+    for k, T in enumerate(poses):
+        res = tracker.update(*render_frame([(cyl, T)], table, seed=k))
+        assert res.status is TrackStatus.TRACKING
+        assert res.weak_dofs == res.refine.weak_dofs >= 1 and "cannot observe" in res.message, k
+        assert adds(cyl.sample_points, res.pose, T) < 0.003

@@ -23,8 +23,9 @@ VIDEO_FPS = 30
 STATUS_BGR = {"tracking": (0, 220, 0), "predicted": (0, 165, 255), "lost": (0, 0, 255)}  # green, orange, red
 FORMAT = """\
 OUT/poses.jsonl, one JSON object per frame: {"im_id", "status" (tracking | predicted | lost),
-"score" (the refiner's, in [0, 1]), "ms" (update time), "message" (why not tracking, "" when
-tracking), "cam_R_m2c" (9 numbers, row-major), "cam_t_m2c" (3 numbers, mm) as in BOP's
+"score" (the refiner's, in [0, 1]), "ms" (update time), "message" (why not tracking, or the
+directions a tracking pose did not observe; "" when none), "weak_dofs" (those directions, e.g. 1
+for a mug's turn with its handle out of view), "cam_R_m2c" (9 numbers, row-major), "cam_t_m2c" (3 numbers, mm) as in BOP's
 scene_gt.json, "T_cam_obj" (4x4, metres)}. Only "tracking" is a confident pose: "predicted" and
 "lost" carry the motion prior's pose (lost: the depth has not supported it for several frames)."""
 
@@ -116,7 +117,7 @@ def frame_record(im_id: int, res) -> dict:
     from .bop import pose_to_bop
 
     return {"im_id": im_id, "status": res.status.value, "score": round(res.score, 4), "ms": round(res.ms, 2),
-            "message": res.message, **pose_to_bop(res.pose), "T_cam_obj": res.pose.tolist()}
+            "message": res.message, "weak_dofs": res.weak_dofs, **pose_to_bop(res.pose), "T_cam_obj": res.pose.tolist()}
 
 
 def _video_frame(rgb, K, mesh, im_id: int, res):
@@ -124,7 +125,8 @@ def _video_frame(rgb, K, mesh, im_id: int, res):
 
     colour = STATUS_BGR[res.status.value]
     return draw_overlay(rgb, K, [(mesh, res.pose, colour, res.status.value)],
-                        title=f"image {im_id}  {res.status.value}  score {res.score:.2f}  {res.ms:.0f} ms")
+                        title=f"image {im_id}  {res.status.value}" + (f" ({res.weak_dofs} unobserved)" if res.weak_dofs else "")
+                        + f"  score {res.score:.2f}  {res.ms:.0f} ms")
 
 
 def cmd_track(args) -> int:

@@ -30,6 +30,7 @@ from .errors import InputError
 from .geometry.se3 import se3_exp, se3_inverse, se3_log
 from .refine.config import MAX_ITERATIONS, RefinerConfig, setting_range, validate_settings
 from .refine.refiner import PoseRefiner, RefineResult
+from .refine.stages import NetworkStage, PolishStage, Stage
 from .render import PreparedMesh
 from .validate import MIN_DEPTH_M, check_depth, check_in_front, check_K, check_pose, check_rgb
 
@@ -86,9 +87,12 @@ class TrackResult:
     prior's); status: TrackStatus; score: the refiner's depth / edge score in [0, 1] this frame
     (when not TRACKING, the best it found from the prediction, below min_score); ms: wall time
     of the update (for a MultiObjectTracker, of all its objects together); message: why the
-    status is not TRACKING ("" when it is); frame: frames since the last reset (0 = the first);
-    predicted: (4, 4) the motion prior's pose, the refinement's start; refine: the frame's
-    RefineResult (of the network's pass when it ran and scored higher)."""
+    status is not TRACKING, or which directions a TRACKING pose did not observe ("" when none);
+    frame: frames since the last reset (0 = the first); predicted: (4, 4) the motion prior's
+    pose, the refinement's start; refine: the frame's RefineResult (its timings_ms show whether
+    the network ran); weak_dofs: when TRACKING, the directions the depth could not observe this
+    frame (RefineResult.weak_dofs, else 0): along them the pose follows the prior and can drift,
+    as a mug's turn about its axis while its handle is out of view."""
 
     pose: np.ndarray
     status: TrackStatus
@@ -98,6 +102,7 @@ class TrackResult:
     frame: int
     predicted: np.ndarray
     refine: RefineResult | None = None
+    weak_dofs: int = 0
 
 
 @dataclass(eq=False)
@@ -128,12 +133,33 @@ class _Track:
             self.velocity = se3_log(pose @ se3_inverse(self.pose))  # the step taken: measured, or the prior's own
         self.low = 0 if ok else self.low + 1
         status = TrackStatus.TRACKING if ok else TrackStatus.LOST if self.low >= cfg.lost_after else TrackStatus.PREDICTED
-        message = "" if ok else (
-            f"score {res.score:.2f} below min_score {cfg.min_score:.2f} for {self.low} frame(s) in a row; the motion "
-            f"prior's pose returned" + (f" (refiner: {res.message})" if res.message else ""))
-        out = TrackResult(pose.copy(), status, float(res.score), ms, message, self.frame, predicted, res)
+        weak = (res.weak_dofs or 0) if ok else 0
+        if not ok:
+            message = (f"score {res.score:.2f} below min_score {cfg.min_score:.2f} for {self.low} frame(s) in a row; the "
+                       f"motion prior's pose returned" + (f" (refiner: {res.message})" if res.message else ""))
+        else:
+            message = (f"{weak} direction(s) the depth cannot observe (such as a turn about the axis of a round visible "
+                       "surface): along them the pose follows the motion prior" if weak else "")
+        out = TrackResult(pose.copy(), status, float(res.score), ms, message, self.frame, predicted, res, weak)
         self.pose, self.tracking, self.frame = pose, ok, self.frame + 1
         return out
+
+
+class _FrameRefiner(PoseRefiner):
+    """The tracker's pipeline, one crop and render per object and frame: the prediction
+    polished, then the network (from the prediction) only where that scores below network_below,
+    then the best pose's polish, then the refiner's other stages (the rescues when kept).
+    network_below 0: the refiner's own order (the network on every frame)."""
+
+    def __init__(self, folder, graphs, manifest, config: RefinerConfig, network_below: float):
+        super().__init__(folder, graphs, manifest, config)
+        self.network_below = network_below
+
+    def stages(self, n_iter: int, timings: dict) -> tuple[Stage, ...]:
+        stages = super().stages(n_iter, timings)
+        if not (self.network_below and self.config.polish and isinstance(stages[0], NetworkStage)):
+            return stages
+        return (PolishStage(self.config), NetworkStage(stages[0].net, below=self.network_below)) + stages[1:]
 
 
 class MultiObjectTracker:
@@ -154,7 +180,8 @@ class MultiObjectTracker:
             raise InputError(f"config must be a TrackerConfig or None, got {type(config).__name__}.")
         self.config, self.K = config, check_K(K)
         self._source = refiner
-        self._refiner = PoseRefiner(refiner.folder, refiner.graphs, refiner.manifest, config.refiner_config(refiner.config))
+        self._refiner = _FrameRefiner(refiner.folder, refiner.graphs, refiner.manifest,
+                                      config.refiner_config(refiner.config), config.network_below)
         self._size: tuple[int, int] | None = None
         self._tracks: dict[Hashable, _Track] = {}
         for key, item in (objects or {}).items():
@@ -198,25 +225,9 @@ class MultiObjectTracker:
             return {}
         keys = list(self._tracks)
         predicted = [self._tracks[k].predict(self.config.damping) for k in keys]
-        results = self._refine(rgb, depth, [self._tracks[k].mesh for k in keys], predicted, t0)
+        results = self._refiner.refine_many(rgb, depth, self.K, [self._tracks[k].mesh for k in keys], predicted)
         ms = (time.perf_counter() - t0) * 1e3
         return {k: self._tracks[k].observe(P, r, self.config, ms) for k, P, r in zip(keys, predicted, results)}
-
-    def _refine(self, rgb, depth, meshes: list, starts: list, t0: float) -> list[RefineResult]:
-        """The prediction polished; the network (from the prediction) for the objects it leaves
-        below network_below; all of them batched."""
-        cfg = self.config
-        if not cfg.network_below or not cfg.iterations:
-            return self._refiner.refine_many(rgb, depth, self.K, meshes, starts)
-        results = self._refiner.refine_many(rgb, depth, self.K, meshes, starts, iterations=0)
-        redo = [i for i, r in enumerate(results) if r.score < cfg.network_below]
-        budget = None if cfg.budget_ms is None else cfg.budget_ms - (time.perf_counter() - t0) * 1e3
-        if redo and (budget is None or budget >= 1.0):
-            again = self._refiner.refine_many(rgb, depth, self.K, [meshes[i] for i in redo], [starts[i] for i in redo],
-                                              budget_ms=budget)
-            for i, r in zip(redo, again):
-                results[i] = r if r.score >= results[i].score else results[i]
-        return results
 
     def _track(self, key: Hashable) -> _Track:
         if key not in self._tracks:

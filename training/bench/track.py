@@ -60,12 +60,15 @@ def _first(flags: np.ndarray, start: int, stop: int) -> int | None:
 
 
 def sequence_metrics(add_s_m: np.ndarray, diameter: float, hidden: np.ndarray, status: Sequence[str] | None = None,
-                     ms: np.ndarray | None = None, edge: int = EDGE_FRAMES, adds_m: np.ndarray | None = None) -> dict:
+                     ms: np.ndarray | None = None, edge: int = EDGE_FRAMES, adds_m: np.ndarray | None = None,
+                     weak_dofs: np.ndarray | None = None) -> dict:
     """add_s_m: (N,) ADD(-S) per frame, metres; hidden: (N,) bool, the object fully hidden;
     status: (N,) TrackStatus values (None: every frame tracking, as ICP); ms: (N,) update
     times (frame 0 reported apart); adds_m: (N,) ADD-S whatever the mesh's symmetries (the
-    shape's fit, blind to a turn the view cannot show) -> the sequence's metrics (shares in
-    [0, 1], mm, ms, frames).
+    shape's fit, blind to a turn the view cannot show); weak_dofs: (N,) the tracker's
+    TrackResult.weak_dofs -> the sequence's metrics (shares in [0, 1], mm, ms, frames);
+    share_flagged: visible TRACKING frames with weak directions; wrong_unflagged: visible
+    TRACKING frames that are not good and carry no weak direction (wrong without a warning).
 
     frames_to_lost: k >= 1 when the k-th hidden frame is the first LOST (0: LOST already on
     the frame before the hidden stretch; None: not LOST while hidden); frames_to_untracked:
@@ -87,6 +90,10 @@ def sequence_metrics(add_s_m: np.ndarray, diameter: float, hidden: np.ndarray, s
            "wrong_tracking_frames": int((tracking & ~good & seen).sum())}
     if adds_m is not None and seen.any():
         out["share_good_adds"] = float((np.asarray(adds_m, np.float64) < ADD_THRESHOLD * diameter)[seen].mean())
+    if weak_dofs is not None and seen.any():
+        flagged = np.asarray(weak_dofs) > 0
+        out.update(share_flagged=float((tracking & flagged)[seen].mean()),
+                   wrong_unflagged=int((tracking & ~good & seen & ~flagged).sum()))
     out["drift_mm"] = out["last_add_s_mm"] - out["first_add_s_mm"] if len(first) and len(last) else None
     if ms is not None and n:
         ms = np.asarray(ms, np.float64)
@@ -132,7 +139,8 @@ def run_sequence(seq: RgbdSequence, src: MeshSource, refiner: PoseRefiner, confi
     "render_ms", "visib"}."""
     T0 = initial_pose(seq, seed)
     tracker = PoseTracker(refiner, seq.mesh, seq.K, T0, config)
-    T_icp, out = T0.copy(), {"render_ms": [], "visib": [], "scflow2": {"add_s_mm": [], "adds_mm": [], "status": [], "score": [], "ms": []}}
+    T_icp, out = T0.copy(), {"render_ms": [], "visib": [], "scflow2": {"add_s_mm": [], "adds_mm": [], "status": [], "score": [], "ms": [],
+                                                                   "weak_dofs": []}}
     if icp is not None:
         out["icp"] = {"add_s_mm": [], "adds_mm": [], "ms": [], "failed": 0}
     t_render = time.perf_counter()
@@ -148,6 +156,7 @@ def run_sequence(seq: RgbdSequence, src: MeshSource, refiner: PoseRefiner, confi
         rec["status"].append(res.status.value)
         rec["score"].append(round(float(res.score), 4))
         rec["ms"].append(round(ms, 2))
+        rec["weak_dofs"].append(res.weak_dofs)
         if icp is not None:
             t0 = time.perf_counter()
             try:
@@ -171,7 +180,8 @@ def summarise(seq: RgbdSequence, runs: dict) -> dict:
         if m in runs:
             r = runs[m]
             out[m] = sequence_metrics(np.asarray(r["add_s_mm"]) / 1e3, seq.mesh.diameter, seq.hidden, r.get("status"), r["ms"],
-                                      adds_m=np.asarray(r["adds_mm"]) / 1e3 if "adds_mm" in r else None)
+                                      adds_m=np.asarray(r["adds_mm"]) / 1e3 if "adds_mm" in r else None,
+                                      weak_dofs=r.get("weak_dofs"))
     return out
 
 
@@ -231,10 +241,11 @@ def _method_table(data: dict, method: str) -> list[str]:
                      _num(m["drift_mm"], 2), _num(m["median_ms"], 1), _num(m["p99_ms"], 1), _num(m["first_ms"], 0),
                      _num(m.get("frames_to_lost"), 0) if "hidden_frames" in m and method == "scflow2" else "-",
                      _num(m.get("frames_to_relock"), 0) if "hidden_frames" in m else "-",
-                     str(m["confident_wrong_hidden"]) if "hidden_frames" in m else "-", str(m["wrong_tracking_frames"])])
+                     str(m["confident_wrong_hidden"]) if "hidden_frames" in m else "-", str(m["wrong_tracking_frames"]),
+                     _pct(m.get("share_flagged")), str(m.get("wrong_unflagged", "-"))])
     return _table(["sequence", "good", "good by ADD-S", "good & tracking", "median ADD(-S) mm", "first-50 mm", "last-50 mm", "drift mm",
                    "median ms", "p99 ms", "frame-0 ms", "to lost", "to re-lock", "confident wrong (hidden)",
-                   "tracking but wrong (visible)"], rows)
+                   "tracking but wrong (visible)", "flagged weak", "wrong, unflagged"], rows)
 
 
 def write_markdown(out: Path, data: dict) -> str:
@@ -253,7 +264,9 @@ def write_markdown(out: Path, data: dict) -> str:
              f"drift: mean ADD(-S) of the last {EDGE_FRAMES} frames minus the first {EDGE_FRAMES}'s; times: the "
              "update's wall time, frame 0 (which prepares the mesh) apart; to lost: the k-th hidden frame is the first LOST; "
              "to re-lock: the k-th frame after the hidden stretch is the first good and TRACKING one; confident wrong: "
-             "TRACKING with ADD(-S) >= 0.1 d on a hidden frame. ICP has no status (every frame counts as tracking).", "", "## Targets", ""]
+             "TRACKING with ADD(-S) >= 0.1 d on a hidden frame; flagged weak: TRACKING with directions the depth cannot "
+             "observe (TrackResult.weak_dofs > 0), over the visible frames; wrong, unflagged: visible TRACKING frames "
+             "not good and not flagged. ICP has no status (every frame counts as tracking).", "", "## Targets", ""]
     lines += _table(["target", "sequence", "value", "met"],
                     [[t["target"], t["sequence"], t["value"], {True: "yes", False: "**no**", None: "-"}[t["pass"]]]
                      for t in data["targets"]])

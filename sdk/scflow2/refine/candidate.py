@@ -68,10 +68,11 @@ class Candidate:
     """pose: (4, 4) T_cam_obj; source: the stage that proposed it; score: pose_score in the
     object's crop (None until scored); floor: it is returned only if it scores at least this;
     base, via: the candidate it refines and how ("polish" or "register"; the selection's tolerance
-    rule); rejected:
-    the guard's reason ("" when it passed); confidence: the network's, for a network end pose;
+    rule); rejected: the guard's reason, or for a refinement that did not improve on its base
+    select.NO_BETTER ("" when it passed); confidence: the network's, for a network end pose;
     trajectory: the network's poses that led to it; render: the strided render it was scored
-    with (reused by a polish of it)."""
+    with (reused by a polish of it); weak_dofs: for a polish, the directions its depth could not
+    observe (PolishResult.weak_dofs)."""
 
     pose: np.ndarray
     source: Source
@@ -83,6 +84,7 @@ class Candidate:
     confidence: float | None = None
     trajectory: tuple[np.ndarray, ...] = ()
     render: RenderResult | None = None
+    weak_dofs: int | None = None
 
     def __post_init__(self):
         P = self.pose

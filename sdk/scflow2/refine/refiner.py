@@ -58,7 +58,11 @@ class RefineResult:
     its last iteration (None when it did not run or the model has none); timings_ms: per stage,
     and "total"; recentred: the start was re-centred on the given mask; input_rotation_error:
     max |R^T R - I| of the given pose (it was projected onto SO(3) when > 0); budget_skipped: the
-    stages that would have run but did not fit the time budget (RefinerConfig.budget_ms)."""
+    stages that would have run but did not fit the time budget (RefinerConfig.budget_ms);
+    weak_dofs: the directions the depth polish could not observe at the returned pose (the
+    returned polish's, or that of the polish run from the returned pose; None when none ran):
+    1 for a turn about the axis of a visible surface of revolution, such as a mug with its
+    handle out of view, 3 for a sphere; along them the pose is the network's or the input's."""
 
     pose: np.ndarray
     initial_pose: np.ndarray
@@ -72,6 +76,7 @@ class RefineResult:
     recentred: bool = False
     input_rotation_error: float = 0.0
     budget_skipped: tuple[str, ...] = ()
+    weak_dofs: int | None = None
 
 
 class PoseRefiner:
@@ -233,8 +238,10 @@ class PoseRefiner:
         traj = best.trajectory if best.source is Source.RELOCATED else (net.trajectory if net is not None else (ctx.initial,))
         msg = "" if status is Status.OK else STATUS_MESSAGES[status].format(score=best.score, why=sel.network_rejected())
         pose = initial.copy() if best.source is Source.INITIAL and not recentred else best.pose @ back
+        weak = best.weak_dofs if best.weak_dofs is not None else next(  # else the polish from it, if it ran
+            (c.weak_dofs for c in sel.pool if c.base is best and c.weak_dofs is not None), None)
         return RefineResult(pose, initial, [T @ back for T in traj], status, float(best.score), best.source, {}, msg,
-                            net.confidence if net is not None else None, recentred, error, skipped)
+                            net.confidence if net is not None else None, recentred, error, skipped, weak)
 
     def _iterations(self, iterations: int | None) -> int:
         n = iterations if iterations is not None else (

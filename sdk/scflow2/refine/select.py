@@ -24,6 +24,9 @@ from .config import GuardConfig, SelectionRule
 from .context import Context
 
 
+NO_BETTER = "no better than its start"  # a polish or registration that did not improve on its base
+
+
 def shift_ratio(cfg: GuardConfig, P0: np.ndarray, P: np.ndarray, diameter: float, sphere: bool = False) -> float:
     """P's move from P0 in units of the guard's reach: 1 on the boundary of the ellipsoid about
     P0's centre (GuardConfig), or with sphere=True of the sphere max_shift_diameters x diameter."""
@@ -120,7 +123,8 @@ def select(ctx: Context, sel: Selection, proposals: list[Candidate], rule: Selec
         if base is not None:  # a polish or a registration of a pool candidate
             tol = rule.tolerance if c.via == "polish" and not base.source.is_input else 0.0
             if c.score <= base.score - tol:
-                continue  # no better than its start
+                pool.append(c.but(rejected=NO_BETTER, base=base))  # kept for what it measured (weak_dofs)
+                continue
             if tol and c.score <= base.score:
                 pool = [p for p in pool if p is not base]  # replaced by its refinement
             floor = max(floor, base.floor)

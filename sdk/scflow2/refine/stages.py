@@ -77,13 +77,16 @@ def _candidate(run: NetworkRun, source: Source, floor: float = 0.0) -> Candidate
 
 
 class NetworkStage:
+    """The network's passes from the start's crop; with `below`, only while the incumbent scores
+    below it (after a polish of the start: a tracker's well-predicted frame needs no network)."""
+
     name, rescue, cost_ms = "network", False, 45
 
-    def __init__(self, net: Network):
-        self.net = net
+    def __init__(self, net: Network, below: float | None = None):
+        self.net, self.below = net, below
 
     def applies(self, ctx, sel):
-        return self.net.n_iter > 0
+        return self.net.n_iter > 0 and (self.below is None or sel.best.score < self.below)
 
     def run(self, ctxs, sels):
         runs = self.net.run(ctxs, [c.crop for c in ctxs], self.net.cfg.passes)
@@ -97,7 +100,7 @@ def _polish(ctx: Context, c: Candidate, cfg: PolishConfig, source: Source) -> li
     if ren is None and np.array_equal(c.pose, cr.P0):
         ren = subsample(cr.render, cfg.render_stride)  # the crop render made at the start
     pol = polish_pose(ctx.mesh, cr.K_crop, c.pose, cr.depth_crop, cfg, ren=ren)
-    return [Candidate(pol.pose, source, base=c, via="polish")] if pol.status is PolishStatus.OK else []
+    return [Candidate(pol.pose, source, base=c, via="polish", weak_dofs=pol.weak_dofs)] if pol.status is PolishStatus.OK else []
 
 
 class PolishStage:
@@ -112,7 +115,7 @@ class PolishStage:
         self.cfg = config
 
     def applies(self, ctx, sel):
-        return self.cfg.polish
+        return self.cfg.polish and sel.eligible()[0].via != "polish"  # (a polished best is polished)
 
     def run(self, ctxs, sels):
         return [self.run_one(ctx, sel) for ctx, sel in zip(ctxs, sels)]
@@ -121,7 +124,7 @@ class PolishStage:
         order, init = sel.eligible(), sel.initial
         top = order[0]
         out = _polish(ctx, top, POLISH, Source.POLISHED_INITIAL if top is init else Source.POLISHED)
-        if top is not init:
+        if top is not init and not any(c.source is Source.POLISHED_INITIAL for c in sel.pool):
             if box_motion(ctx.mesh, ctx.crop.K_crop, init.pose, top.pose)[0] > INITIAL_POLISH_MIN_MOVE * ctx.mesh.diameter:
                 out += _polish(ctx, init, INITIAL_POLISH, Source.POLISHED_INITIAL)
         elif init.score < self.cfg.selection.risky_floor:
@@ -210,7 +213,7 @@ class TurnStage:
         out = []
         for ctx, sel in zip(ctxs, sels):
             turned = turned_poses(sel.best.pose, *ctx.mesh.principal_axis, TURN_DEG)
-            out.append([Candidate(c.pose, Source.TURNED) for T in turned
+            out.append([Candidate(c.pose, Source.TURNED, weak_dofs=c.weak_dofs) for T in turned
                         for c in _polish(ctx, Candidate(T, Source.TURNED), POLISH, Source.TURNED)])
         return out
 
