@@ -21,7 +21,8 @@ from scflow2_training.model.config import DepthResidual  # noqa: E402
 from scflow2_training.model.geometry import (  # noqa: E402
     apply_pose_update, pose_induced_flow, project, rot6d_to_matrix, se3_exp,
 )
-from scflow2_training.model.se3_layer import cholesky_solve6, gauss_newton_step  # noqa: E402
+from scflow2_training.model.correlation import lookup, lookup_grid_sample  # noqa: E402
+from scflow2_training.model.se3_layer import cholesky_solve6, gauss_newton_field, gauss_newton_step, refined_field  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -62,6 +63,38 @@ def test_cholesky_matches_solve():
     H = A @ A.transpose(1, 2) + 0.5 * torch.eye(6, dtype=torch.float64)
     b = torch.randn(10, 6, generator=g, dtype=torch.float64)
     np.testing.assert_allclose(cholesky_solve6(H, b).numpy(), torch.linalg.solve(H, b).numpy(), atol=1e-10)
+
+
+def test_gather_lookup_equals_grid_sample():
+    """The exported lookup (one gather a level) is the bilinear, zero-padded grid_sample lookup,
+    also for windows partly or wholly off the map (flows of up to 30 cells)."""
+    g = torch.Generator().manual_seed(0)
+    pyramid = [torch.randn(2, 256, 16 // 2**lvl, 16 // 2**lvl, generator=g, dtype=torch.float64) for lvl in range(3)]
+    for scale in (0.5, 4.0, 30.0):
+        flow = torch.randn(2, 2, 16, 16, generator=g, dtype=torch.float64) * scale
+        np.testing.assert_allclose(lookup(pyramid, flow, 3).numpy(), lookup_grid_sample(pyramid, flow, 3).numpy(),
+                                   atol=1e-12)
+
+
+def test_cells_last_solve_equals_the_reference_step():
+    """gauss_newton_field (the exported, cells-last form) = gauss_newton_step + refined_field."""
+    g = torch.Generator().manual_seed(1)
+    B, n, E = 2, 64, 8
+    X1 = torch.randn(B, n, 3, generator=g, dtype=torch.float64) * 0.04 + torch.tensor([0.01, -0.02, 0.6], dtype=torch.float64)
+    delta = torch.randn(B, n, 3, generator=g, dtype=torch.float64)
+    weight = torch.rand(B, n, 3, generator=g, dtype=torch.float64)
+    ae = torch.randn(B, n, E, generator=g, dtype=torch.float64)
+    valid = (torch.rand(B, n, generator=g) > 0.2).to(torch.float64)
+    K = torch.tensor([[40.0, 0, 7.5], [0, 40.0, 7.5], [0, 0, 1]], dtype=torch.float64).expand(B, 3, 3)
+    R = torch.linalg.matrix_exp(torch.tensor([[0, -0.1, 0.2], [0.1, 0, -0.3], [-0.2, 0.3, 0]], dtype=torch.float64)).expand(B, 3, 3)
+    t = torch.randn(B, 3, generator=g, dtype=torch.float64) * 0.01
+    dx, dx_global = gauss_newton_step(X1, delta, weight, ae, valid, K, DepthResidual.METRIC, 2.5, 1e-4)
+    R_i, t_i = refined_field(dx, R, t)
+    ref = torch.cat([R_i.reshape(B, n, 9), 10 * t_i, dx, valid[..., None]], -1).transpose(1, 2)
+    cols = lambda x: x.transpose(1, 2)  # noqa: E731
+    field, glob = gauss_newton_field(X1, cols(delta), cols(weight), cols(ae), valid[:, None], K, R, t, 2.5, 1e-4)
+    np.testing.assert_allclose(field.numpy(), ref.numpy(), atol=1e-10)
+    np.testing.assert_allclose(glob.numpy(), dx_global.numpy(), atol=1e-10)
 
 
 def test_gauss_newton_recovers_known_small_motion():

@@ -25,7 +25,44 @@ def build_pyramid(f_ren: torch.Tensor, f_real: torch.Tensor, levels: int) -> lis
 
 
 def lookup(pyramid: list[torch.Tensor], flow: torch.Tensor, radius: int) -> torch.Tensor:
-    """pyramid: levels (B, N, h_l, w_l); flow: (B, 2, g, g) grid cells -> (B, L*(2r+1)^2, g, g)."""
+    """pyramid: levels (B, N, h_l, w_l); flow: (B, 2, g, g) grid cells -> (B, L*(2r+1)^2, g, g).
+
+    The window's taps share one fractional offset, so the bilinear lookup is one gather of the
+    (2r+2)^2 integer neighbourhood per cell and level (indices clamped into the map, taps outside
+    it masked to 0 = zero padding) and a separable blend; equal to grid_sample (bilinear, zeros,
+    align_corners=True) up to float rounding, with ~10x fewer ops and no GridSample."""
+    B, _, g, _ = flow.shape
+    n = g * g
+    ys, xs = torch.meshgrid(torch.arange(g, dtype=flow.dtype, device=flow.device), torch.arange(g, dtype=flow.dtype, device=flow.device), indexing="ij")
+    centre = (torch.stack([xs, ys], 0)[None] + flow).reshape(B, 2, n, 1)  # (x, y) per cell
+    k = 2 * radius + 1
+    taps = torch.arange(-radius, radius + 2, device=flow.device)  # k + 1 integer taps around floor
+    out = []
+    for lvl, corr in enumerate(pyramid):
+        h, w = corr.shape[-2:]
+        # grid coordinate at level l of a level-0 position p: (p + 0.5) / 2^l - 0.5
+        pts = (centre + 0.5) / 2**lvl - 0.5
+        p0 = torch.floor(pts)
+        frac = pts - p0  # (B, 2, n, 1)
+        # clamp the floor so the index arithmetic stays small; a clamped window lies wholly outside
+        lo = torch.tensor([-radius - 2, -radius - 2], dtype=flow.dtype, device=flow.device).reshape(1, 2, 1, 1)
+        hi = torch.tensor([w + radius, h + radius], dtype=flow.dtype, device=flow.device).reshape(1, 2, 1, 1)
+        p0 = torch.minimum(torch.maximum(p0, lo), hi).to(torch.int64)
+        pos = p0 + taps  # (B, 2, n, k+1) integer coordinates of the taps
+        size = torch.tensor([w, h], device=flow.device).reshape(1, 2, 1, 1)
+        inside = ((pos >= 0) & (pos < size)).to(flow.dtype)
+        pos = torch.minimum(torch.maximum(pos, torch.zeros_like(pos)), size - 1)
+        idx = pos[:, 1, :, :, None] * w + pos[:, 0, :, None, :]  # (B, n, k+1, k+1) row-major
+        win = torch.gather(corr.reshape(B, n, h * w), 2, idx.reshape(B, n, (k + 1) ** 2)).reshape(B, n, k + 1, k + 1)
+        win = win * (inside[:, 1, :, :, None] * inside[:, 0, :, None, :])
+        fx, fy = frac[:, 0, :, :, None], frac[:, 1, :, :, None]  # (B, n, 1, 1)
+        rows = win[:, :, :k] * (1 - fy) + win[:, :, 1:] * fy
+        out.append((rows[..., :k] * (1 - fx) + rows[..., 1:] * fx).reshape(B, n, k * k))
+    return torch.cat(out, -1).permute(0, 2, 1).reshape(B, -1, g, g)
+
+
+def lookup_grid_sample(pyramid: list[torch.Tensor], flow: torch.Tensor, radius: int) -> torch.Tensor:
+    """The reference form of lookup (one GridSample per level), kept for the parity test."""
     B, _, g, _ = flow.shape
     ys, xs = torch.meshgrid(torch.arange(g, dtype=flow.dtype, device=flow.device), torch.arange(g, dtype=flow.dtype, device=flow.device), indexing="ij")
     centre = torch.stack([xs, ys], 0)[None] + flow  # (B, 2, g, g) (x, y)

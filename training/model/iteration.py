@@ -19,9 +19,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .config import ModelConfig
+from .config import DepthResidual, ModelConfig
 from .correlation import lookup
-from .se3_layer import gauss_newton_step, refined_field
+from .se3_layer import gauss_newton_field, gauss_newton_step, refined_field
 from .update import UpdateBlock
 
 MOTION_CLAMP = 50.0
@@ -74,13 +74,19 @@ class Iteration(nn.Module):
         corr = lookup(pyramid, lookup_flow, cfg.corr_radius)
         motion = self.motion_features(X1, induced_flow, field_R, field_t, real_depth, grid_mask)
         h, delta, weight, ae = self.update(h, inp, corr, motion, ae)
-        flat = lambda x: x.permute(0, 2, 3, 1).reshape(B, g * g, -1)  # noqa: E731
-        valid = grid_mask.reshape(B, g * g)
-        dx, dx_global = gauss_newton_step(X1, flat(delta), flat(weight), flat(ae), valid, K_grid,
-                                          cfg.depth_residual, cfg.gn_damping, cfg.gn_lm)
-        R_i, t_i = refined_field(dx, field_R, field_t)
-        field = torch.cat([R_i.reshape(B, g * g, 9), 10 * t_i, dx, valid[..., None]], -1)
-        field = field.reshape(B, g, g, -1).permute(0, 3, 1, 2)
+        if cfg.depth_residual is DepthResidual.METRIC:  # cells-last form: few, wide ONNX ops
+            cols = lambda x: x.reshape(B, x.shape[1], g * g)  # noqa: E731
+            field, dx_global = gauss_newton_field(X1, cols(delta), cols(weight), cols(ae), cols(grid_mask), K_grid,
+                                                  field_R, field_t, cfg.gn_damping, cfg.gn_lm)
+            field = field.reshape(B, -1, g, g)
+        else:
+            flat = lambda x: x.permute(0, 2, 3, 1).reshape(B, g * g, -1)  # noqa: E731
+            valid = grid_mask.reshape(B, g * g)
+            dx, dx_global = gauss_newton_step(X1, flat(delta), flat(weight), flat(ae), valid, K_grid,
+                                              cfg.depth_residual, cfg.gn_damping, cfg.gn_lm)
+            R_i, t_i = refined_field(dx, field_R, field_t)
+            field = torch.cat([R_i.reshape(B, g * g, 9), 10 * t_i, dx, valid[..., None]], -1)
+            field = field.reshape(B, g, g, -1).permute(0, 3, 1, 2)
         aux_flow = (induced_flow + delta[:, :2]) * grid_mask
         if with_confidence:
             n_valid = grid_mask.sum((1, 2, 3)).clamp_min(1.0)

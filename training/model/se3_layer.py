@@ -98,3 +98,91 @@ def refined_field(dx: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> tuple[t
     (B, N, 3, 3), (B, N, 3)."""
     dR, dt = se3_exp(dx)
     return dR @ R[:, None], (dR @ t[:, None, :, None])[..., 0] + dt
+
+
+def _cholesky_solve6_cols(H: list, b: list) -> list:
+    """cholesky_solve6 on a list-of-entries layout: H[i][j], b[i] same-shaped tensors (any shape)."""
+    n = 6
+    L = [[None] * n for _ in range(n)]
+    for i in range(n):
+        for j in range(i + 1):
+            s = H[i][j]
+            for k in range(j):
+                s = s - L[i][k] * L[j][k]
+            L[i][j] = torch.sqrt(s.clamp_min(1e-12)) if i == j else s / L[j][j]
+    y = [None] * n
+    for i in range(n):
+        s = b[i]
+        for k in range(i):
+            s = s - L[i][k] * y[k]
+        y[i] = s / L[i][i]
+    x = [None] * n
+    for i in reversed(range(n)):
+        s = y[i]
+        for k in range(i + 1, n):
+            s = s - L[k][i] * x[k]
+        x[i] = s / L[i][i]
+    return x
+
+
+def _se3_exp_cols(dx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """se3_exp with the twist on dim 1: dx (B, 6, N) -> R (B, 3, 3, N), t (B, 3, N)."""
+    v, w = dx[:, :3], dx[:, 3:]
+    theta2 = (w * w).sum(1, keepdim=True)  # (B, 1, N)
+    small = theta2 < 1e-8
+    t2 = torch.where(small, torch.ones_like(theta2), theta2)
+    theta = torch.sqrt(t2)
+    sin, cos = torch.sin(theta), torch.cos(theta)
+    a = torch.where(small, 1 - theta2 / 6, sin / theta)[:, None]
+    b = torch.where(small, 0.5 - theta2 / 24, (1 - cos) / t2)[:, None]
+    c = torch.where(small, 1 / 6 - theta2 / 120, (theta - sin) / (t2 * theta))[:, None]
+    w0, w1, w2 = w.split(1, 1)
+    z = torch.zeros_like(w0)
+    W = torch.cat([z, -w2, w1, w2, z, -w0, -w1, w0, z], 1).reshape(w.shape[0], 3, 3, -1)
+    W2 = (W[:, :, :, None] * W[:, None]).sum(2)  # W @ W per column
+    eye = torch.eye(3, dtype=dx.dtype, device=dx.device)[None, :, :, None]
+    R = eye + a * W + b * W2
+    V = eye + b * W + c * W2
+    return R, (V * v[:, None]).sum(2)
+
+
+def gauss_newton_field(X1: torch.Tensor, delta: torch.Tensor, weight: torch.Tensor, ae: torch.Tensor,
+                       valid: torch.Tensor, K: torch.Tensor, field_R: torch.Tensor, field_t: torch.Tensor,
+                       damping: float, lm: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """gauss_newton_step (METRIC) + refined_field in a cells-last layout (few, wide ONNX ops).
+
+    X1: (B, N, 3); delta, weight: (B, 3, N); ae: (B, E, N); valid: (B, 1, N); K (B, 3, 3); field
+    (R (B, 3, 3), t (B, 3)) -> (field (B, 19, N) = [R'_i (9), 10 t'_i (3), dx_i (6), valid],
+    dx_global (B, 6)). Same math as gauss_newton_step + refined_field; the global system is
+    solved as an extra column next to the per-cell ones."""
+    B, N = X1.shape[:2]
+    fx, fy = K[:, 0, 0, None, None], K[:, 1, 1, None, None]  # (B, 1, 1)
+    X, Y, Zr = X1.transpose(1, 2).split(1, 1)  # (B, 1, N)
+    Z = Zr.clamp_min(0.05)
+    a, b = fx / Z, fy / Z
+    p02, p12 = -fx * X / Z**2, -fy * Y / Z**2
+    z = torch.zeros_like(X)
+    # J = J_pi(X1) [I | -[X1]_x], rows (u, v, z), columns [v, w]; zero products dropped (exact)
+    J = torch.cat([a, z, p02, p02 * Y, a * Zr - p02 * X, -a * Y,
+                   z, b, p12, p12 * Y - b * Zr, -p12 * X, b * X,
+                   z, z, a, a * Y, -a * X, z], 1).reshape(B, 3, 6, N)
+    wJ = J * (weight * valid)[:, :, None]  # (B, 3, 6, N)
+    M = (wJ[:, :, :, None] * J[:, :, None]).sum(1).reshape(B, 36, N)
+    g = (wJ * delta[:, :, None]).sum(1)  # (B, 6, N)
+    d2 = (ae * ae).sum(1)
+    dist = d2[:, :, None] + d2[:, None, :] - 2 * ae.transpose(1, 2) @ ae
+    A = torch.sigmoid(-dist.clamp_min(0))  # (B, N, N)
+    Mg = torch.cat([M, g], 1)  # (B, 42, N)
+    Hb = Mg @ A.transpose(1, 2)  # column i: sum_j A_ij [M_j, g_j]
+    Hb = torch.cat([Hb, Mg.sum(2, keepdim=True)], 2)  # + the global system (A = 1): (B, 42, N + 1)
+    e = Hb.split(1, 1)
+    H = [[e[6 * i + j] for j in range(6)] for i in range(6)]
+    for i in range(6):
+        H[i][i] = H[i][i] + (lm * H[i][i] + damping)
+    x = torch.cat(_cholesky_solve6_cols(H, list(e[36:])), 1)  # (B, 6, N + 1)
+    dx, dx_global = x[:, :, :N], x[:, :, N]
+    dR, dt = _se3_exp_cols(dx)  # (B, 3, 3, N), (B, 3, N)
+    R_i = (dR[:, :, :, None] * field_R[:, None, :, :, None]).sum(2)  # dR @ R per cell
+    t_i = (dR * field_t[:, None, :, None]).sum(2) + dt
+    field = torch.cat([R_i.reshape(B, 9, N), 10 * t_i, dx, valid], 1)
+    return field, dx_global
