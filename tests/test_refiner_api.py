@@ -394,6 +394,30 @@ def test_the_best_refined_pose_is_polished_even_when_the_initial_one_scores_high
             assert err(new.best.pose) > 0.02 and new.best.score < 0.8
 
 
+def test_a_second_polish_stage_polishes_the_network_pose_not_the_polished_start(refiner, frame):
+    """The tracker's order (polish, network, polish): the input 3 mm off is polished first; the
+    network's pose, 6 mm off, scores below that polish, yet the second polish stage polishes the
+    network's pose (the best not yet polished), and a stage with nothing left to polish does not run."""
+    from scflow2.refine.stages import PolishStage
+
+    Pg = _centred(refiner, frame, frame.T_gt)
+    P0, Pn = Pg.copy(), Pg.copy()
+    P0[0, 3] += 0.003
+    Pn[0, 3] += 0.006
+    ctx = _context(refiner, frame, P0)
+    stage, cfg = PolishStage(refiner.config), refiner.config
+    sel = Selection.start(ctx.score(Candidate(P0, Source.INITIAL)))
+    sel = select(ctx, sel, stage.run_one(ctx, sel), cfg.selection, cfg.guard, None)
+    polished_start = next(c for c in sel.pool if c.source is Source.POLISHED_INITIAL)
+    assert not stage.applies(ctx, sel)  # the start is polished: nothing left
+    sel = _propose(refiner, ctx, sel, [Candidate(Pn, Source.NETWORK)])
+    net = next(c for c in sel.pool if c.source is Source.NETWORK)
+    assert sel.eligible()[0] is polished_start and net.score < polished_start.score
+    assert stage.applies(ctx, sel)
+    out = stage.run_one(ctx, sel)
+    assert [c.base for c in out] == [net] and out[0].source is Source.POLISHED
+
+
 def test_a_pose_the_depth_does_not_support_comes_back_unchanged_as_unsupported(frame):
     """A floor no candidate reaches (1.0): the input comes back exactly, chosen INITIAL, status
     UNSUPPORTED with a message, and its own score; the default returns a refined pose, OK."""

@@ -1,4 +1,4 @@
-"""All-pairs correlation pyramid and its lookup (RAFT style, ONNX GridSample friendly).
+"""All-pairs correlation pyramid and its lookup (RAFT style; the lookup exports as gathers, no GridSample).
 
 corr[b, i, y, x] = <f_ren[b, :, cell i], f_real[b, :, y, x]> / sqrt(C), average-pooled 2x per
 level. Lookup: around each rendered cell's position + lookup flow (grid cells), a
@@ -30,7 +30,7 @@ def lookup(pyramid: list[torch.Tensor], flow: torch.Tensor, radius: int) -> torc
     The window's taps share one fractional offset, so the bilinear lookup is one gather of the
     (2r+2)^2 integer neighbourhood per cell and level (indices clamped into the map, taps outside
     it masked to 0 = zero padding) and a separable blend; equal to grid_sample (bilinear, zeros,
-    align_corners=True) up to float rounding, with ~10x fewer ops and no GridSample."""
+    align_corners=True) up to float rounding, in fewer and cheaper ONNX ops (benchmarks/DECISIONS.md)."""
     B, _, g, _ = flow.shape
     n = g * g
     ys, xs = torch.meshgrid(torch.arange(g, dtype=flow.dtype, device=flow.device), torch.arange(g, dtype=flow.dtype, device=flow.device), indexing="ij")

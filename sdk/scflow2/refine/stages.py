@@ -104,7 +104,8 @@ def _polish(ctx: Context, c: Candidate, cfg: PolishConfig, source: Source) -> li
 
 
 class PolishStage:
-    """The best candidate's polish; the input's own polish too when the best moved away from it
+    """The best candidate's polish (the best not yet polished: after a tracker's polish of its
+    start, the network's pose); the input's own polish too when the best moved away from it
     (so that a small input error is not traded for a pose that merely scores alike); and when the
     input scores best but low, the best refined pose's polish (a pose a centimetre off can score
     as low as a far worse input and reach the truth only through its polish)."""
@@ -115,23 +116,29 @@ class PolishStage:
         self.cfg = config
 
     def applies(self, ctx, sel):
-        return self.cfg.polish and sel.eligible()[0].via != "polish"  # (a polished best is polished)
+        return self.cfg.polish and _unpolished(sel) is not None
 
     def run(self, ctxs, sels):
         return [self.run_one(ctx, sel) for ctx, sel in zip(ctxs, sels)]
 
     def run_one(self, ctx: Context, sel: Selection) -> list[Candidate]:
-        order, init = sel.eligible(), sel.initial
-        top = order[0]
+        order, init, top = sel.eligible(), sel.initial, _unpolished(sel)
         out = _polish(ctx, top, POLISH, Source.POLISHED_INITIAL if top is init else Source.POLISHED)
-        if top is not init and not any(c.source is Source.POLISHED_INITIAL for c in sel.pool):
-            if box_motion(ctx.mesh, ctx.crop.K_crop, init.pose, top.pose)[0] > INITIAL_POLISH_MIN_MOVE * ctx.mesh.diameter:
+        if top is not init:
+            moved = box_motion(ctx.mesh, ctx.crop.K_crop, init.pose, top.pose)[0] > INITIAL_POLISH_MIN_MOVE * ctx.mesh.diameter
+            if moved and not any(c.source is Source.POLISHED_INITIAL for c in sel.pool):
                 out += _polish(ctx, init, INITIAL_POLISH, Source.POLISHED_INITIAL)
         elif init.score < self.cfg.selection.risky_floor:
-            refined = next((c for c in order[1:] if not np.array_equal(c.pose, init.pose)), None)
+            refined = next((c for c in order if c is not init and not np.array_equal(c.pose, init.pose)), None)
             if refined is not None:
                 out += _polish(ctx, refined, POLISH, Source.POLISHED)
         return out
+
+
+def _unpolished(sel: Selection) -> Candidate | None:
+    """The best eligible candidate that is not a polish and has not been polished (None: none)."""
+    done = {id(c.base) for c in sel.pool if c.via == "polish"}
+    return next((c for c in sel.eligible() if c.via != "polish" and id(c) not in done), None)
 
 
 class RegisterStage:
