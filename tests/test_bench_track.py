@@ -75,7 +75,8 @@ def test_targets_table():
     assert rows[("hidden", "more")] and rows[("slow-object", ">=")] and rows[("slow-object", "drift")]
     assert ("slow-object", "more") not in rows and ("hidden", ">=") not in rows
     res["hidden"]["icp"] = res["hidden"]["scflow2"]
-    assert {(r["sequence"], r["target"].split()[0]): r["pass"] for r in track.targets(res)}[("hidden", "more")] is None
+    tie = next(r for r in track.targets(res) if r["sequence"] == "hidden" and r["target"].startswith("more"))
+    assert tie["pass"] is None and "(tie; median ADD(-S) 1.5 vs 1.5 mm)" in tie["value"]  # median of the visible 8 x 1, 6 x 2, 2 x 30 mm
 
 
 def test_tracker_config_from_json(tmp_path):

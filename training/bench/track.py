@@ -211,8 +211,9 @@ def targets(results: dict) -> list[dict]:
                       "value": f"{t['confident_wrong_hidden']} frames", "pass": t["confident_wrong_hidden"] == 0}]
         if icp is not None:
             tie = t["share_good"] == icp["share_good"]
+            broken = f"; median ADD(-S) {_num(t['median_add_s_mm'], 1)} vs {_num(icp['median_add_s_mm'], 1)} mm"
             rows.append({"target": "more good frames than ICP", "sequence": name,
-                         "value": f"{_pct(t['share_good'])} vs {_pct(icp['share_good'])}" + (" (tie)" if tie else ""),
+                         "value": f"{_pct(t['share_good'])} vs {_pct(icp['share_good'])}" + (f" (tie{broken})" if tie else ""),
                          "pass": None if tie else t["share_good"] > icp["share_good"]})
     return rows
 
