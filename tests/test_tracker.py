@@ -209,12 +209,13 @@ def test_the_network_runs_only_where_the_polished_prediction_scores_low(refiner,
     assert [s.name for s in multi._refiner.stages(2, {})] == ["polish", "network", "polish", "register"]
     every = MultiObjectTracker(refiner, K_QVGA, {}, TrackerConfig(network_below=0.0))
     assert [s.name for s in every._refiner.stages(2, {})] == ["network", "polish", "register"]
-    for below, runs in ((1.0, True), (0.01, False)):
-        tracker = PoseTracker(refiner, mesh, K_QVGA, sequence[0][2], TrackerConfig(network_below=below))
+    for below, runs, polish in ((1.0, True, True), (0.01, False, True), (0.01, False, False), (1.0, True, False)):
+        tracker = PoseTracker(refiner, mesh, K_QVGA, sequence[0][2], TrackerConfig(network_below=below, polish=polish))
         for rgb, depth, T in sequence[:3]:
             res = tracker.update(rgb, depth)
-            assert ("network" in res.refine.timings_ms) is runs and res.status is TrackStatus.TRACKING
-            assert pose_errors(mesh, res.pose, T)["add_mm"] < 3.0
+            assert ("network" in res.refine.timings_ms) is runs and ("polish" in res.refine.timings_ms) is polish
+            if polish or runs:  # (neither: the prediction is returned unrefined)
+                assert res.status is TrackStatus.TRACKING and pose_errors(mesh, res.pose, T)["add_mm"] < (3.0 if polish else 8.0)
 
 
 @pytest.mark.parametrize("kw, match", [({"damping": 1.5}, "damping"), ({"lost_after": 0}, "lost_after"),

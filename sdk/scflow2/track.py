@@ -148,7 +148,8 @@ class _Track:
 class _FrameRefiner(PoseRefiner):
     """The tracker's pipeline, one crop and render per object and frame: the prediction
     polished, then the network (from the prediction) only where that scores below network_below,
-    then the best pose's polish, then the refiner's other stages (the rescues when kept).
+    then the best pose's polish, then the refiner's other stages (the rescues when kept). Without
+    the polish the network runs where the prediction itself scores below network_below;
     network_below 0: the refiner's own order (the network on every frame)."""
 
     def __init__(self, folder, graphs, manifest, config: RefinerConfig, network_below: float):
@@ -156,8 +157,8 @@ class _FrameRefiner(PoseRefiner):
         self.network_below = network_below
 
     def stages(self, n_iter: int, timings: dict) -> tuple[Stage, ...]:
-        stages = super().stages(n_iter, timings)
-        if not (self.network_below and self.config.polish and isinstance(stages[0], NetworkStage)):
+        stages = super().stages(n_iter, timings)  # (network, polish, ...); network alone without select_by_score
+        if not (self.network_below and self.config.select_by_score):
             return stages
         return (PolishStage(self.config), NetworkStage(stages[0].net, below=self.network_below)) + stages[1:]
 
