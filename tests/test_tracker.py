@@ -268,3 +268,22 @@ def test_a_turn_the_depth_cannot_see_is_reported(refiner, table):
         assert res.status is TrackStatus.TRACKING
         assert res.weak_dofs == res.refine.weak_dofs >= 1 and "cannot observe" in res.message, k
         assert adds(cyl.sample_points, res.pose, T) < 0.003
+
+
+def test_a_failed_polish_is_not_tried_again(refiner, mesh, sequence, monkeypatch):
+    """Every polish fails (as on a frame whose depth misses the object): the tracker's second polish
+    stage does not repeat the first one's polish of the same pose."""
+    import scflow2.refine.stages as stages
+    from scflow2.refine.polish import PolishResult, PolishStatus
+
+    tried = []
+
+    def failing(mesh, K, T, depth, cfg, ren=None):
+        tried.append(np.array(T))
+        return PolishResult(np.array(T), 0, 0.0, float("inf"), 1, PolishStatus.DEGENERATE)
+
+    monkeypatch.setattr(stages, "polish_pose", failing)
+    for below in (0.85, 0.01):
+        tried.clear()
+        PoseTracker(refiner, mesh, K_QVGA, sequence[0][2], TrackerConfig(network_below=below)).update(*sequence[0][:2])
+        assert tried and all(not np.array_equal(a, b) for i, a in enumerate(tried) for b in tried[:i]), below

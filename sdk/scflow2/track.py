@@ -91,8 +91,8 @@ class TrackResult:
     frame: frames since the last reset (0 = the first); predicted: (4, 4) the motion prior's
     pose, the refinement's start; refine: the frame's RefineResult (its timings_ms show whether
     the network ran); weak_dofs: when TRACKING, the directions the depth could not observe this
-    frame (RefineResult.weak_dofs, else 0): along them the pose follows the prior and can drift,
-    as a mug's turn about its axis while its handle is out of view."""
+    frame (RefineResult.weak_dofs, else 0): along them the pose is the network's or the prior's
+    and can drift, as a mug's turn about its axis while its handle is out of view."""
 
     pose: np.ndarray
     status: TrackStatus
@@ -138,8 +138,9 @@ class _Track:
             message = (f"score {res.score:.2f} below min_score {cfg.min_score:.2f} for {self.low} frame(s) in a row; the "
                        f"motion prior's pose returned" + (f" (refiner: {res.message})" if res.message else ""))
         else:
-            message = (f"{weak} direction(s) the depth cannot observe (such as a turn about the axis of a round visible "
-                       "surface): along them the pose follows the motion prior" if weak else "")
+            message = (f"{weak} direction(s) the depth cannot observe (a turn about the axis of a round visible surface, "
+                       "a slide along a flat face seen head-on): along them the pose is the network's or the motion "
+                       "prior's" if weak else "")
         out = TrackResult(pose.copy(), status, float(res.score), ms, message, self.frame, predicted, res, weak)
         self.pose, self.tracking, self.frame = pose, ok, self.frame + 1
         return out
@@ -158,9 +159,10 @@ class _FrameRefiner(PoseRefiner):
 
     def stages(self, n_iter: int, timings: dict) -> tuple[Stage, ...]:
         stages = super().stages(n_iter, timings)  # (network, polish, ...); network alone without select_by_score
-        if not (self.network_below and self.config.select_by_score):
+        if not self.network_below:
             return stages
-        return (PolishStage(self.config), NetworkStage(stages[0].net, below=self.network_below)) + stages[1:]
+        gated = NetworkStage(stages[0].net, below=self.network_below)
+        return (PolishStage(self.config), gated) + stages[1:] if self.config.select_by_score else (gated,)
 
 
 class MultiObjectTracker:

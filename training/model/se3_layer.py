@@ -149,7 +149,8 @@ def _se3_exp_cols(dx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 def gauss_newton_field(X1: torch.Tensor, delta: torch.Tensor, weight: torch.Tensor, ae: torch.Tensor,
                        valid: torch.Tensor, K: torch.Tensor, field_R: torch.Tensor, field_t: torch.Tensor,
                        damping: float, lm: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """gauss_newton_step (METRIC) + refined_field in a cells-last layout (few, wide ONNX ops).
+    """gauss_newton_step + refined_field in a cells-last layout (few, wide ONNX ops), for the
+    METRIC depth residual only (iteration.py keeps gauss_newton_step for OFFICIAL_INVERSE).
 
     X1: (B, N, 3); delta, weight: (B, 3, N); ae: (B, E, N); valid: (B, 1, N); K (B, 3, 3); field
     (R (B, 3, 3), t (B, 3)) -> (field (B, 19, N) = [R'_i (9), 10 t'_i (3), dx_i (6), valid],

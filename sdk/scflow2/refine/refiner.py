@@ -60,7 +60,8 @@ class RefineResult:
     max |R^T R - I| of the given pose (it was projected onto SO(3) when > 0); budget_skipped: the
     stages that would have run but did not fit the time budget (RefinerConfig.budget_ms);
     weak_dofs: the directions the depth polish could not observe at the returned pose (the
-    returned polish's, or that of the polish run from the returned pose; None when none ran):
+    returned polish's, or that of the polish run from the returned pose in this call; None when
+    neither is known, as for a registration or a re-located network pose):
     1 for a turn about the axis of a visible surface of revolution, such as a mug with its
     handle out of view, 3 for a sphere; along them the pose is the network's or the input's."""
 

@@ -106,9 +106,10 @@ def _polish(ctx: Context, c: Candidate, cfg: PolishConfig, source: Source) -> li
 class PolishStage:
     """The best candidate's polish (the best not yet polished: after a tracker's polish of its
     start, the network's pose); the input's own polish too when the best moved away from it
-    (so that a small input error is not traded for a pose that merely scores alike); and when the
-    input scores best but low, the best refined pose's polish (a pose a centimetre off can score
-    as low as a far worse input and reach the truth only through its polish)."""
+    (so that a small input error is not traded for a pose that merely scores alike), unless the
+    input was polished already; and when the input scores best but low, the best refined pose's
+    polish (a pose a centimetre off can score as low as a far worse input and reach the truth
+    only through its polish)."""
 
     name, rescue, cost_ms = "polish", False, 15
 
@@ -123,16 +124,22 @@ class PolishStage:
 
     def run_one(self, ctx: Context, sel: Selection) -> list[Candidate]:
         order, init, top = sel.eligible(), sel.initial, _unpolished(sel)
-        out = _polish(ctx, top, POLISH, Source.POLISHED_INITIAL if top is init else Source.POLISHED)
+        out = _attempt(ctx, top, POLISH, Source.POLISHED_INITIAL if top is init else Source.POLISHED)
         if top is not init:
             moved = box_motion(ctx.mesh, ctx.crop.K_crop, init.pose, top.pose)[0] > INITIAL_POLISH_MIN_MOVE * ctx.mesh.diameter
             if moved and not any(c.source is Source.POLISHED_INITIAL for c in sel.pool):
-                out += _polish(ctx, init, INITIAL_POLISH, Source.POLISHED_INITIAL)
+                out += _attempt(ctx, init, INITIAL_POLISH, Source.POLISHED_INITIAL)
         elif init.score < self.cfg.selection.risky_floor:
             refined = next((c for c in order if c is not init and not np.array_equal(c.pose, init.pose)), None)
             if refined is not None:
-                out += _polish(ctx, refined, POLISH, Source.POLISHED)
+                out += _attempt(ctx, refined, POLISH, Source.POLISHED)
         return out
+
+
+def _attempt(ctx: Context, c: Candidate, cfg: PolishConfig, source: Source) -> list[Candidate]:
+    """_polish, or where the polish fails a record that it was tried (score -inf: never selected,
+    and not polished again by a later polish stage)."""
+    return _polish(ctx, c, cfg, source) or [Candidate(c.pose, source, score=-np.inf, base=c, via="polish")]
 
 
 def _unpolished(sel: Selection) -> Candidate | None:
