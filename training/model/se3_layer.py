@@ -24,30 +24,8 @@ from .geometry import se3_exp, skew
 
 def cholesky_solve6(H: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """H: (..., 6, 6) SPD; b: (..., 6) -> (..., 6), unrolled (ONNX has no Cholesky op)."""
-    n = 6
-    L = [[None] * n for _ in range(n)]
-    for i in range(n):
-        for j in range(i + 1):
-            s = H[..., i, j]
-            for k in range(j):
-                s = s - L[i][k] * L[j][k]
-            if i == j:
-                L[i][j] = torch.sqrt(s.clamp_min(1e-12))
-            else:
-                L[i][j] = s / L[j][j]
-    y = [None] * n
-    for i in range(n):
-        s = b[..., i]
-        for k in range(i):
-            s = s - L[i][k] * y[k]
-        y[i] = s / L[i][i]
-    x = [None] * n
-    for i in reversed(range(n)):
-        s = y[i]
-        for k in range(i + 1, n):
-            s = s - L[k][i] * x[k]
-        x[i] = s / L[i][i]
-    return torch.stack(x, -1)
+    lower = [[H[..., i, j] if j <= i else None for j in range(6)] for i in range(6)]
+    return torch.stack(_cholesky_solve6_entries(lower, [b[..., i] for i in range(6)]), -1)
 
 
 def _jacobians(X1: torch.Tensor, K: torch.Tensor, mode: DepthResidual) -> torch.Tensor:
@@ -100,8 +78,9 @@ def refined_field(dx: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> tuple[t
     return dR @ R[:, None], (dR @ t[:, None, :, None])[..., 0] + dt
 
 
-def _cholesky_solve6_cols(H: list, b: list) -> list:
-    """cholesky_solve6 on a list-of-entries layout: H[i][j], b[i] same-shaped tensors (any shape)."""
+def _cholesky_solve6_entries(H: list, b: list) -> list:
+    """The unrolled 6 x 6 Cholesky solve on entries: H[i][j] (j <= i; the upper ones are not
+    read) and b[i] same-shaped tensors of any shape -> the six entries of x."""
     n = 6
     L = [[None] * n for _ in range(n)]
     for i in range(n):
@@ -180,7 +159,7 @@ def gauss_newton_field(X1: torch.Tensor, delta: torch.Tensor, weight: torch.Tens
     H = [[e[6 * i + j] for j in range(6)] for i in range(6)]
     for i in range(6):
         H[i][i] = H[i][i] + (lm * H[i][i] + damping)
-    x = torch.cat(_cholesky_solve6_cols(H, list(e[36:])), 1)  # (B, 6, N + 1)
+    x = torch.cat(_cholesky_solve6_entries(H, list(e[36:])), 1)  # (B, 6, N + 1)
     dx, dx_global = x[:, :, :N], x[:, :, N]
     dR, dt = _se3_exp_cols(dx)  # (B, 3, 3, N), (B, 3, N)
     R_i = (dR[:, :, :, None] * field_R[:, None, :, :, None]).sum(2)  # dR @ R per cell

@@ -227,7 +227,7 @@ class TurnStage:
         out = []
         for ctx, sel in zip(ctxs, sels):
             turned = turned_poses(sel.best.pose, *ctx.mesh.principal_axis, TURN_DEG)
-            out.append([Candidate(c.pose, Source.TURNED, weak_dofs=c.weak_dofs) for T in turned
+            out.append([c.but(base=None, via="") for T in turned  # proposals of their own, not refinements
                         for c in _polish(ctx, Candidate(T, Source.TURNED), POLISH, Source.TURNED)])
         return out
 
