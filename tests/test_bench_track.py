@@ -108,3 +108,18 @@ def test_tiny_run_writes_its_reports(tmp_path):
     md = (tmp_path / "track.md").read_text()
     assert saved["meta"]["command"] in md and "## Targets" in md and "| hidden |" in md
     assert data["targets"] == saved["targets"]
+
+
+def test_frames_rendered_up_front_are_the_frames_the_sequence_renders():
+    from scflow2 import PoseRefiner, default_model_dir
+    from scflow2_training.data.sequence import make_sequence, profile_sources
+
+    src = profile_sources(["slow-object"])[0]
+    seq = make_sequence(src.mesh, "slow-object", frames=3, seed=0)
+    frames, ms = track.render_frames(seq)
+    assert len(frames) == len(ms) == 3 and all(t > 0 for t in ms)
+    for fr, again in zip(frames, seq):
+        assert fr.clean_depth is None and fr.index == again.index
+        assert np.array_equal(fr.rgb, again.rgb) and np.array_equal(fr.depth, again.depth)
+    rec = track.track_frames(seq, frames, src, PoseRefiner.from_onnx(default_model_dir()), TrackerConfig(), 0)
+    assert len(rec["ms"]) == len(rec["add_s_mm"]) == 3 and rec["status"][0] == "tracking"

@@ -11,8 +11,9 @@ ADD(-S) of the last 50 frames minus that of the first 50), update time median / 
 frame, which prepares the mesh, apart), frames to report LOST after the full occlusion begins,
 frames to re-lock after it ends (ADD(-S) < 0.1 d and TRACKING), and confident wrong poses
 (TRACKING with ADD(-S) >= 0.1 d) on the hidden frames. ICP has no status: every frame counts as
-tracking. Writes track.json, track.md and track.png into --out. Poses T_cam_obj (4, 4) metres,
-errors in mm, times in ms.
+tracking. A sequence's frames are rendered first, then each method runs over them alone (an
+update's time is the tracker's own). Writes track.json, track.md and track.png into --out.
+Poses T_cam_obj (4, 4) metres, errors in mm, times in ms.
 """
 
 from __future__ import annotations
@@ -132,32 +133,49 @@ def frame_add_s_m(src: MeshSource, T_est: np.ndarray, T_gt: np.ndarray) -> float
     return adds(src.points, T_est, T_gt) if len(src.symmetries) > 1 else add(src.points, T_est, T_gt)
 
 
+def render_frames(seq: RgbdSequence, bar=None) -> tuple[list, list[float]]:
+    """Every frame of seq rendered up front (without its noise-free depth, which no method
+    reads) -> (frames, render ms per frame)."""
+    frames, ms = [], []
+    for i in range(len(seq)):
+        t0 = time.perf_counter()
+        frames.append(dataclasses.replace(seq.frame(i), clean_depth=None))
+        ms.append(round((time.perf_counter() - t0) * 1e3, 1))
+        if bar is not None:
+            bar.update(1)
+    return frames, ms
+
+
+def track_frames(seq: RgbdSequence, frames: Sequence, src: MeshSource, refiner: PoseRefiner, config: TrackerConfig,
+                 seed: int, bar=None) -> dict:
+    """A PoseTracker with config over seq's rendered frames from initial_pose -> per-frame lists
+    {add_s_mm, adds_mm, status, score, ms, weak_dofs}."""
+    tracker = PoseTracker(refiner, seq.mesh, seq.K, initial_pose(seq, seed), config)
+    results, ms = [], []
+    for fr in frames:
+        t0 = time.perf_counter()
+        results.append(tracker.update(fr.rgb, fr.depth))
+        ms.append(round((time.perf_counter() - t0) * 1e3, 2))
+        if bar is not None:
+            bar.update(1)
+    return {"add_s_mm": [round(frame_add_s_m(src, r.pose, fr.T_cam_obj) * 1e3, 3) for r, fr in zip(results, frames)],
+            "adds_mm": [round(adds(src.points, r.pose, fr.T_cam_obj) * 1e3, 3) for r, fr in zip(results, frames)],
+            "status": [r.status.value for r in results], "score": [round(float(r.score), 4) for r in results],
+            "ms": ms, "weak_dofs": [r.weak_dofs for r in results]}
+
+
 def run_sequence(seq: RgbdSequence, src: MeshSource, refiner: PoseRefiner, config: TrackerConfig, icp: IcpMethod | None,
                  seed: int, bar=None) -> dict:
     """Track seq with a PoseTracker and (icp given) frame-to-frame ICP from the same start ->
     per-frame lists {"scflow2": {add_s_mm, status, score, ms}, "icp": {add_s_mm, ms, failed},
-    "render_ms", "visib"}."""
-    T0 = initial_pose(seq, seed)
-    tracker = PoseTracker(refiner, seq.mesh, seq.K, T0, config)
-    T_icp, out = T0.copy(), {"render_ms": [], "visib": [], "scflow2": {"add_s_mm": [], "adds_mm": [], "status": [], "score": [], "ms": [],
-                                                                   "weak_dofs": []}}
+    "render_ms", "visib"}. The frames are rendered first and each method runs over them alone,
+    so an update's time is the tracker's own (no rendering or ICP between two updates)."""
+    frames, render_ms = render_frames(seq, bar)
+    out = {"render_ms": render_ms, "visib": [round(fr.visib_fract, 4) for fr in frames],
+           "scflow2": track_frames(seq, frames, src, refiner, config, seed, bar)}
     if icp is not None:
-        out["icp"] = {"add_s_mm": [], "adds_mm": [], "ms": [], "failed": 0}
-    t_render = time.perf_counter()
-    for fr in seq:
-        out["render_ms"].append(round((time.perf_counter() - t_render) * 1e3, 1))
-        out["visib"].append(round(fr.visib_fract, 4))
-        t0 = time.perf_counter()
-        res = tracker.update(fr.rgb, fr.depth)
-        ms = (time.perf_counter() - t0) * 1e3
-        rec = out["scflow2"]
-        rec["add_s_mm"].append(round(frame_add_s_m(src, res.pose, fr.T_cam_obj) * 1e3, 3))
-        rec["adds_mm"].append(round(adds(src.points, res.pose, fr.T_cam_obj) * 1e3, 3))
-        rec["status"].append(res.status.value)
-        rec["score"].append(round(float(res.score), 4))
-        rec["ms"].append(round(ms, 2))
-        rec["weak_dofs"].append(res.weak_dofs)
-        if icp is not None:
+        T_icp, out["icp"] = initial_pose(seq, seed), {"add_s_mm": [], "adds_mm": [], "ms": [], "failed": 0}
+        for fr in frames:
             t0 = time.perf_counter()
             try:
                 T_icp = np.asarray(icp(_frame(seq, fr, src), T_icp), np.float64)
@@ -167,9 +185,8 @@ def run_sequence(seq: RgbdSequence, src: MeshSource, refiner: PoseRefiner, confi
             out["icp"]["ms"].append(round((time.perf_counter() - t0) * 1e3, 2))
             out["icp"]["add_s_mm"].append(round(frame_add_s_m(src, T_icp, fr.T_cam_obj) * 1e3, 3))
             out["icp"]["adds_mm"].append(round(adds(src.points, T_icp, fr.T_cam_obj) * 1e3, 3))
-        if bar is not None:
-            bar.update(1)
-        t_render = time.perf_counter()
+            if bar is not None:
+                bar.update(1)
     return out
 
 
@@ -263,7 +280,8 @@ def write_markdown(out: Path, data: dict) -> str:
              f"hidden; good by ADD-S: the same with ADD-S for every mesh (the shape's fit: blind to a turn about an axis "
              "the view cannot show, such as a mug's with its handle out of sight); "
              f"drift: mean ADD(-S) of the last {EDGE_FRAMES} frames minus the first {EDGE_FRAMES}'s; times: the "
-             "update's wall time, frame 0 (which prepares the mesh) apart; to lost: the k-th hidden frame is the first LOST; "
+             "update's wall time over frames rendered beforehand (nothing else runs between two updates), frame 0 "
+             "(which prepares the mesh) apart; to lost: the k-th hidden frame is the first LOST; "
              "to re-lock: the k-th frame after the hidden stretch is the first good and TRACKING one; confident wrong: "
              "TRACKING with ADD(-S) >= 0.1 d on a hidden frame; flagged weak: TRACKING with directions the depth cannot "
              "observe (TrackResult.weak_dofs > 0), over the visible frames; wrong, unflagged: visible TRACKING frames "
@@ -388,7 +406,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     refiner = PoseRefiner.from_onnx(model)
     icp, icp_skipped = _icp(args.no_icp)
     sources = profile_sources(args.sequences, args.seed)
-    bar = tqdm(total=len(args.sequences) * args.frames, desc="tracking", disable=args.no_progress, file=sys.stderr)
+    steps = 2 + (icp is not None)  # render, track, ICP
+    bar = tqdm(total=len(args.sequences) * args.frames * steps, desc="tracking", disable=args.no_progress, file=sys.stderr)
     sequences, results, per_frame = {}, {}, {}
     for name, src in zip(args.sequences, sources):
         bar.set_description(name)

@@ -1,0 +1,72 @@
+"""Compare TrackerConfig variants on the tracking benchmark's sequences (`bench/track.py`: the same
+meshes, trajectories, noise and starts for the same seed). Each sequence is rendered once; one
+tracker per variant then follows it in lockstep (every variant updates on frame k, in an order
+rotated from frame to frame, before any sees frame k + 1), so that a change in the machine's
+speed falls on all variants alike and their times compare within the run.
+
+    python benchmarks/tracker_variants.py VARIANTS_JSON [SEED] [SEQUENCES] [--out=FILE.json]
+    python benchmarks/tracker_variants.py '{"default": {}, "it1": {"iterations": 1}}' 1 slow-object,occluder
+
+VARIANTS_JSON maps a name to TrackerConfig keyword arguments. Per variant and sequence: the share
+of good frames (ADD(-S) < 0.1 d over the visible frames), median ADD(-S) mm, drift mm, median /
+p99 update ms, frames to LOST after the full occlusion, confident wrong poses while hidden; then
+per variant the pooled figures over all sequences and the per-sequence p99 ratio to the first
+variant (median over sequences).
+"""
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from scflow2 import PoseRefiner, PoseTracker, TrackerConfig, default_model_dir
+from scflow2_training.bench.track import DEFAULT_SEQUENCES, frame_add_s_m, initial_pose, render_frames, sequence_metrics
+from scflow2_training.data.sequence import make_sequence, profile_sources
+
+
+def main(variants: str, seed: str = "1", sequences: str = ",".join(DEFAULT_SEQUENCES), out: str | None = None) -> dict:
+    configs = {name: TrackerConfig(**kw) for name, kw in json.loads(variants).items()}
+    names, seed = sequences.split(","), int(seed)
+    refiner = PoseRefiner.from_onnx(default_model_dir())
+    results: dict = {v: {} for v in configs}
+    for name, src in zip(names, profile_sources(names, seed)):
+        seq = make_sequence(src.mesh, name, 300, seed, name=name)
+        frames, _ = render_frames(seq)
+        trackers = {v: PoseTracker(refiner, seq.mesh, seq.K, initial_pose(seq, seed), c) for v, c in configs.items()}
+        recs = {v: ([], []) for v in configs}  # ((pose, status) per frame, ms)
+        for i, fr in enumerate(frames):
+            order = list(configs)[i % len(configs):] + list(configs)[:i % len(configs)]
+            for v in order:
+                t0 = time.perf_counter()
+                res = trackers[v].update(fr.rgb, fr.depth)
+                recs[v][0].append((res.pose, res.status.value))
+                recs[v][1].append((time.perf_counter() - t0) * 1e3)
+        for v, (res, ms) in recs.items():
+            add_s = np.array([frame_add_s_m(src, T, fr.T_cam_obj) for (T, _), fr in zip(res, frames)])
+            results[v][name] = sequence_metrics(add_s, seq.mesh.diameter, seq.hidden, [st for _, st in res], ms)
+            m = results[v][name]
+            print(f"{name:14s} {v:12s} good {100 * m['share_good']:5.1f} %  median {m['median_add_s_mm']:5.1f} mm  "
+                  f"drift {m['drift_mm']:6.2f} mm  {m['median_ms']:5.1f} / {m['p99_ms']:5.1f} ms"
+                  + (f"  lost after {m['frames_to_lost']}  confident wrong {m['confident_wrong_hidden']}"
+                     if "frames_to_lost" in m else ""), flush=True)
+    first = next(iter(configs))
+    print("\nvariant       good (all seq)  sequences >= 98 %  median ms  worst p99 ms  p99 / first (median)")
+    for v, per in results.items():
+        good = np.mean([m["share_good"] for m in per.values()])
+        ok = sum(m["share_good"] >= 0.98 for m in per.values())
+        ratio = np.median([per[s]["p99_ms"] / results[first][s]["p99_ms"] for s in per])
+        print(f"{v:12s}  {100 * good:6.1f} %        {ok} of {len(per)}            "
+              f"{np.median([m['median_ms'] for m in per.values()]):6.1f}     "
+              f"{max(m['p99_ms'] for m in per.values()):6.1f}        {ratio:.3f}")
+    data = {"seed": seed, "sequences": names, "variants": json.loads(variants), "results": results}
+    if out:
+        Path(out).write_text(json.dumps(data, indent=1))
+    return data
+
+
+if __name__ == "__main__":
+    args = [a for a in sys.argv[1:] if not a.startswith("--out")]
+    out_arg = next((a.split("=", 1)[1] for a in sys.argv[1:] if a.startswith("--out=")), None)
+    main(*args, out=out_arg)
