@@ -151,17 +151,17 @@ def track_frames(seq: RgbdSequence, frames: Sequence, src: MeshSource, refiner: 
     """A PoseTracker with config over seq's rendered frames from initial_pose -> per-frame lists
     {add_s_mm, adds_mm, status, score, ms, weak_dofs}."""
     tracker = PoseTracker(refiner, seq.mesh, seq.K, initial_pose(seq, seed), config)
-    results, ms = [], []
+    kept, ms = [], []  # per frame (pose, status, score, weak_dofs): the TrackResult itself holds its renders
     for fr in frames:
         t0 = time.perf_counter()
-        results.append(tracker.update(fr.rgb, fr.depth))
+        r = tracker.update(fr.rgb, fr.depth)
         ms.append(round((time.perf_counter() - t0) * 1e3, 2))
+        kept.append((r.pose, r.status.value, round(float(r.score), 4), r.weak_dofs))
         if bar is not None:
             bar.update(1)
-    return {"add_s_mm": [round(frame_add_s_m(src, r.pose, fr.T_cam_obj) * 1e3, 3) for r, fr in zip(results, frames)],
-            "adds_mm": [round(adds(src.points, r.pose, fr.T_cam_obj) * 1e3, 3) for r, fr in zip(results, frames)],
-            "status": [r.status.value for r in results], "score": [round(float(r.score), 4) for r in results],
-            "ms": ms, "weak_dofs": [r.weak_dofs for r in results]}
+    return {"add_s_mm": [round(frame_add_s_m(src, k[0], fr.T_cam_obj) * 1e3, 3) for k, fr in zip(kept, frames)],
+            "adds_mm": [round(adds(src.points, k[0], fr.T_cam_obj) * 1e3, 3) for k, fr in zip(kept, frames)],
+            "status": [k[1] for k in kept], "score": [k[2] for k in kept], "ms": ms, "weak_dofs": [k[3] for k in kept]}
 
 
 def run_sequence(seq: RgbdSequence, src: MeshSource, refiner: PoseRefiner, config: TrackerConfig, icp: IcpMethod | None,
