@@ -8,7 +8,9 @@ of the full image; the crop's K_crop = A K (crop.py).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Callable
 
 import numpy as np
 
@@ -17,7 +19,7 @@ from ..geometry.camera import scale_intrinsics
 from ..render import Light, PreparedMesh, RenderResult, render, render_strided, subsample
 from .candidate import Candidate, Source, Status
 from .crop import crop_box_from_pose, warp_depth, warp_rgb
-from .inputs import CropInputs, crop_inputs, grid_depth_from_crop
+from .inputs import CropInputs, crop_inputs, grid_depth_from_crop, input_mask
 from .score import pose_score
 
 SCORE_STRIDE = 2  # candidates are scored on every 2nd crop pixel (the polish's render stride too)
@@ -34,8 +36,9 @@ class Frame:
 
 @dataclass(frozen=True, eq=False)
 class Crop:
-    """The crop at pose P0 and the network's inputs there. status: OK, or why it cannot be
-    refined (OUT_OF_IMAGE, NOT_VISIBLE, NO_DEPTH)."""
+    """The crop at pose P0. status: OK, or why it cannot be refined (OUT_OF_IMAGE, NOT_VISIBLE,
+    NO_DEPTH). The network's inputs (`inputs`, `grid_real_depth`) are made when a network stage
+    first reads them: a tracker frame that the polish alone settles never needs them."""
 
     P0: np.ndarray
     status: Status
@@ -43,11 +46,22 @@ class Crop:
     K_grid: np.ndarray
     depth_crop: np.ndarray  # observed depth in the crop, unmasked (polish and score mask themselves)
     render: RenderResult  # the crop render at P0
-    inputs: CropInputs
     grid_xyz: np.ndarray
     grid_mask: np.ndarray
     grid_ren_depth: np.ndarray
-    grid_real_depth: np.ndarray
+    rgb_crop: Callable[[], np.ndarray] = field(repr=False)  # -> (S, S, 3) uint8, the observed RGB in the crop
+    radius: float = 0.0  # the object's radius, metres
+    stride: int = 1
+
+    @cached_property
+    def inputs(self) -> CropInputs:
+        ren = self.render
+        return crop_inputs(self.rgb_crop(), self.depth_crop, ren.rgb, ren.depth, ren.mask, self.K_crop, self.P0[:3, 3],
+                           self.radius)
+
+    @cached_property
+    def grid_real_depth(self) -> np.ndarray:
+        return grid_depth_from_crop(self.inputs.real_depth_masked, self.stride)
 
     @property
     def runs_network(self) -> bool:
@@ -55,23 +69,23 @@ class Crop:
 
 
 def make_crop(frame: Frame, mesh: PreparedMesh, P0: np.ndarray, rho: float, size: int, stride: int) -> Crop:
-    """Crop from P0, render once at P0, network inputs. Raises InputError when P0 cannot be cropped."""
+    """Crop from P0, render once at P0 (the network's inputs follow when read). Raises
+    InputError when P0 cannot be cropped."""
     box = crop_box_from_pose(mesh, frame.K, P0, rho, size)
     K_crop = box.K_crop(frame.K)
     K_grid = scale_intrinsics(K_crop, stride)
     ren = render(mesh, K_crop, P0, (size, size), light=Light(), background=0.5)
     grid = render(mesh, K_grid, P0, (size // stride, size // stride), shade=False)
     depth_crop = warp_depth(frame.depth, box)
-    inp = crop_inputs(warp_rgb(frame.rgb, box), depth_crop, ren.rgb, ren.depth, ren.mask, K_crop, P0[:3, 3], mesh.diameter / 2)
     status = Status.OK
     if not box.overlaps(*frame.rgb.shape[:2]):
         status = Status.OUT_OF_IMAGE
     elif grid.mask.sum() == 0:
         status = Status.NOT_VISIBLE
-    elif not np.any(inp.real_depth_masked > 0):
+    elif not np.any(input_mask(ren.mask) & (depth_crop > 0)):  # the masked real depth (CropInputs) is empty
         status = Status.NO_DEPTH
-    return Crop(P0, status, K_crop, K_grid, depth_crop, ren, inp, grid.xyz_obj, grid.mask, grid.depth,
-                grid_depth_from_crop(inp.real_depth_masked, stride), )
+    return Crop(P0, status, K_crop, K_grid, depth_crop, ren, grid.xyz_obj, grid.mask, grid.depth,
+                lambda: warp_rgb(frame.rgb, box), mesh.diameter / 2, stride)
 
 
 def croppable(mesh: PreparedMesh, K: np.ndarray, T: np.ndarray, rho: float, size: int) -> bool:

@@ -45,6 +45,11 @@ def xyz_map(depth: np.ndarray, K: np.ndarray, t0: np.ndarray, radius_m: float) -
     return np.concatenate([xyz, valid[..., None]], -1).transpose(2, 0, 1).astype(np.float32)
 
 
+def input_mask(ren_mask: np.ndarray) -> np.ndarray:
+    """(S, S) bool rendered mask -> the pixels the real inputs keep: the mask dilated by DILATE_FRAC x S."""
+    return dilate_mask(ren_mask, int(round(DILATE_FRAC * ren_mask.shape[0])))
+
+
 def crop_inputs(
     real_rgb: np.ndarray,
     real_depth: np.ndarray,
@@ -58,8 +63,7 @@ def crop_inputs(
     """real_rgb: (S, S, 3) uint8; real_depth: (S, S) metres; ren_rgb: (S, S, 3) float [0, 1];
     ren_depth: (S, S) metres; ren_mask: (S, S) bool; K_crop: (3, 3); t0: (3,) initial
     translation; radius_m: object radius -> CropInputs."""
-    s = ren_mask.shape[0]
-    keep = dilate_mask(ren_mask, int(round(DILATE_FRAC * s)))
+    keep = input_mask(ren_mask)
     rgb = np.where(keep[..., None], real_rgb.astype(np.float32) / 255.0, 0.0)
     depth = np.where(keep, real_depth, 0.0).astype(np.float32)
     return CropInputs(
