@@ -54,10 +54,12 @@ class TrackerConfig:
     the cost); iterations: network iterations when it runs (a pose one frame old needs few);
     polish: the depth polish (of the prediction, and after the network); rescue: keep the
     refiner's rescue stages (registration, multi-start, turn, relocation) for low-scoring frames
-    (slow, off: the prior and `reset` handle those frames); budget_ms: the refiner's time budget per update
-    (None: none); damping: the share of the last step the prior predicts (0: start from the last
-    pose, 1: constant velocity); min_score: the refiner's score a frame needs to count as
-    tracking; lost_after: frames in a row below min_score before the status is LOST."""
+    (slow, off: the prior and `reset` handle those frames; they keep their own thresholds, so with
+    network_below below them a rescue can run on a frame the network skipped); budget_ms: the
+    refiner's time budget per update (None: none); damping: the share of the last step the prior
+    predicts (0: start from the last pose, 1: constant velocity); min_score: the refiner's score a
+    frame needs to count as tracking; lost_after: frames in a row below min_score before the
+    status is LOST. The evidence for the defaults: benchmarks/DECISIONS.md, "Tracker"."""
 
     network_below: float = field(default=0.85, metadata=setting_range(0.0, 1.0, " (score; 0: every frame)"))
     iterations: int = field(default=2, metadata=setting_range(0, MAX_ITERATIONS, integer=True))
