@@ -101,3 +101,31 @@ def test_grid_flow_is_crop_flow_over_stride(bumpy_mesh, K_vga):
     full = project(Kc, se3_act(T, pts)) - project(Kc, se3_act(T0, pts))
     np.testing.assert_allclose(flow_g[g.mask], full / 8, atol=1e-9)
     assert scaled_box(box, 8).size == 16
+
+
+def test_a_lazy_crop_has_the_eager_crops_status_and_renders(bumpy_mesh, K_vga):
+    """make_crop(lazy=True) renders the full crop only when read, and gives the status, strided
+    renders and network inputs of the eager crop; NO_DEPTH included (depth only far from the object)."""
+    from scflow2.refine.candidate import Status
+    from scflow2.refine.context import Frame, make_crop
+    from scflow2.render import subsample
+
+    T = make_pose(so3_exp([0.2, 0.1, 0.3]), [0.03, -0.02, 0.6])
+    ren = render(bumpy_mesh, K_vga, T, (480, 640))
+    rgb = np.full((480, 640, 3), 90, np.uint8)
+    seen = np.where(ren.mask, ren.depth, 0).astype(np.float32)
+    far = np.zeros((480, 640), np.float32)
+    far[:20, :20] = 1.0  # valid depth, but nowhere near the object
+    for depth, status in ((seen, Status.OK), (far, Status.NO_DEPTH)):
+        eager = make_crop(Frame(rgb, depth, K_vga), bumpy_mesh, T, 1.1, 128, 8)
+        lazy = make_crop(Frame(rgb, depth, K_vga), bumpy_mesh, T, 1.1, 128, 8, lazy=True)
+        assert eager.status is lazy.status is status
+        assert ("render" in lazy.__dict__) is (status is Status.NO_DEPTH)  # decided on the strided render when it can be
+        for s in (2, 4):
+            a, b = eager.strided(s), lazy.strided(s)
+            np.testing.assert_array_equal(a.mask, b.mask)
+            np.testing.assert_allclose(a.depth, b.depth, rtol=1e-6)
+        np.testing.assert_array_equal(subsample(lazy.render, 2).mask, lazy.strided(2).mask)
+        for k in ("real_rgb", "real_xyz", "ren_rgb", "ren_xyz"):
+            np.testing.assert_array_equal(getattr(eager.inputs, k), getattr(lazy.inputs, k))
+        np.testing.assert_array_equal(eager.grid_real_depth, lazy.grid_real_depth)

@@ -38,20 +38,40 @@ class Frame:
 class Crop:
     """The crop at pose P0. status: OK, or why it cannot be refined (OUT_OF_IMAGE, NOT_VISIBLE,
     NO_DEPTH). The network's inputs (`inputs`, `grid_real_depth`) are made when a network stage
-    first reads them: a tracker frame that the polish alone settles never needs them."""
+    first reads them, and in a lazy crop the full render at P0 too: a tracker frame that the
+    polish alone settles needs only the strided render (`strided`)."""
 
     P0: np.ndarray
     status: Status
     K_crop: np.ndarray
     K_grid: np.ndarray
     depth_crop: np.ndarray  # observed depth in the crop, unmasked (polish and score mask themselves)
-    render: RenderResult  # the crop render at P0
     grid_xyz: np.ndarray
     grid_mask: np.ndarray
     grid_ren_depth: np.ndarray
+    mesh: PreparedMesh = field(repr=False)
+    make_render: Callable[[], RenderResult] = field(repr=False)  # -> the shaded (S, S) render at P0
     rgb_crop: Callable[[], np.ndarray] = field(repr=False)  # -> (S, S, 3) uint8, the observed RGB in the crop
     radius: float = 0.0  # the object's radius, metres
     stride: int = 1
+    _strided: dict = field(default_factory=dict, repr=False)  # render stride -> RenderResult, while `render` is not made
+
+    @cached_property
+    def render(self) -> RenderResult:
+        """The crop render at P0 (shaded, full size)."""
+        return self.make_render()
+
+    def strided(self, s: int) -> RenderResult:
+        """The render at P0 at every s-th crop pixel: a lazy crop's own strided render (the same
+        pixels as `render`, render_strided), else `render` subsampled."""
+        if s in self._strided:
+            return self._strided[s]
+        if "render" in self.__dict__:
+            return subsample(self.render, s)
+        half = self._strided.get(2) if s % 2 == 0 else None
+        self._strided[s] = subsample(half, s // 2) if half is not None else render_strided(
+            self.mesh, self.K_crop, self.P0, self.depth_crop.shape, s)
+        return self._strided[s]
 
     @cached_property
     def inputs(self) -> CropInputs:
@@ -68,24 +88,37 @@ class Crop:
         return self.status in (Status.OK, Status.NO_DEPTH)
 
 
-def make_crop(frame: Frame, mesh: PreparedMesh, P0: np.ndarray, rho: float, size: int, stride: int) -> Crop:
-    """Crop from P0, render once at P0 (the network's inputs follow when read). Raises
-    InputError when P0 cannot be cropped."""
+def make_crop(frame: Frame, mesh: PreparedMesh, P0: np.ndarray, rho: float, size: int, stride: int,
+              lazy: bool = False) -> Crop:
+    """Crop from P0 and render at P0 (the network's inputs follow when read). lazy: the full
+    render too, when first read; the status then comes from the strided render where that
+    decides it (its pixels are the full render's). Raises InputError when P0 cannot be cropped."""
     box = crop_box_from_pose(mesh, frame.K, P0, rho, size)
     K_crop = box.K_crop(frame.K)
     K_grid = scale_intrinsics(K_crop, stride)
-    ren = render(mesh, K_crop, P0, (size, size), light=Light(), background=0.5)
     grid = render(mesh, K_grid, P0, (size // stride, size // stride), shade=False)
     depth_crop = warp_depth(frame.depth, box)
+    make_render = lambda: render(mesh, K_crop, P0, (size, size), light=Light(), background=0.5)  # noqa: E731
+    full = None if lazy else make_render()
+    half = render_strided(mesh, K_crop, P0, (size, size), SCORE_STRIDE) if lazy else None
     status = Status.OK
     if not box.overlaps(*frame.rgb.shape[:2]):
         status = Status.OUT_OF_IMAGE
     elif grid.mask.sum() == 0:
         status = Status.NOT_VISIBLE
-    elif not np.any(input_mask(ren.mask) & (depth_crop > 0)):  # the masked real depth (CropInputs) is empty
-        status = Status.NO_DEPTH
-    return Crop(P0, status, K_crop, K_grid, depth_crop, ren, grid.xyz_obj, grid.mask, grid.depth,
-                lambda: warp_rgb(frame.rgb, box), mesh.diameter / 2, stride)
+    else:
+        valid = depth_crop > 0
+        if half is not None:  # the strided render's hits are the full render's: valid depth near them decides
+            some = np.zeros_like(valid)
+            some[::SCORE_STRIDE, ::SCORE_STRIDE] = half.mask
+            full = None if np.any(input_mask(some) & valid) else make_render()
+        if full is not None and not np.any(input_mask(full.mask) & valid):  # the masked real depth (CropInputs) is empty
+            status = Status.NO_DEPTH
+    crop = Crop(P0, status, K_crop, K_grid, depth_crop, grid.xyz_obj, grid.mask, grid.depth, mesh, make_render,
+                lambda: warp_rgb(frame.rgb, box), mesh.diameter / 2, stride, {} if half is None else {SCORE_STRIDE: half})
+    if full is not None:
+        crop.__dict__["render"] = full  # made already: fills the cached_property
+    return crop
 
 
 def croppable(mesh: PreparedMesh, K: np.ndarray, T: np.ndarray, rho: float, size: int) -> bool:
@@ -126,7 +159,7 @@ class Context:
             return c
         cr = self.crop
         if c.source is Source.INITIAL and np.array_equal(c.pose, cr.P0):
-            ren = subsample(cr.render, SCORE_STRIDE)  # the crop render made before the network
+            ren = cr.strided(SCORE_STRIDE)  # the crop render made at the start
         else:
             ren = render_strided(self.mesh, cr.K_crop, c.pose, cr.depth_crop.shape, SCORE_STRIDE)
         sc = pose_score(self.mesh, cr.K_crop, c.pose, cr.depth_crop, stride=SCORE_STRIDE, ren=ren).score
@@ -134,9 +167,9 @@ class Context:
 
 
 def make_context(frame: Frame, mesh: PreparedMesh, P0: np.ndarray, rho: float, size: int, stride: int,
-                 has_mask: bool = False, deadline: float | None = None) -> Context:
+                 has_mask: bool = False, deadline: float | None = None, lazy: bool = False) -> Context:
     try:
-        crop = make_crop(frame, mesh, P0, rho, size, stride)
+        crop = make_crop(frame, mesh, P0, rho, size, stride, lazy)
     except InputError as exc:  # this object only: the others of refine_many go on
         return Context(frame, mesh, P0, None, Status.INVALID_POSE, str(exc), has_mask, deadline)
     return Context(frame, mesh, P0, crop, crop.status, "", has_mask, deadline)

@@ -81,6 +81,8 @@ class RefineResult:
 
 
 class PoseRefiner:
+    lazy_crops = False  # the crop's full render made only when read (where the network may not run: the tracker)
+
     def __init__(self, folder: Path, graphs: Graphs, manifest, config: RefinerConfig):
         self.folder, self.graphs, self.manifest, self.config = Path(folder), graphs, manifest, config
         if manifest.pose_update not in POSE_UPDATE_MODES:
@@ -211,7 +213,7 @@ class PoseRefiner:
                 traces[i].timings["mask_recentre"] = (time.perf_counter() - t0) * 1e3
         t0 = time.perf_counter()  # crop and render at the start
         ctxs = [make_context(frame, m, P0, self.config.rho, self.manifest.crop_size, self.manifest.stride, M is not None,
-                             deadline) for (m, _), P0, M in zip(centred, starts, masks)]
+                             deadline, self.lazy_crops) for (m, _), P0, M in zip(centred, starts, masks)]
         net_timings: dict[str, float] = {"crop_render": time.perf_counter() - t0}
         sels = self.run_stages(ctxs, self.stages(n_iter, net_timings), traces)
         if not self.config.select_by_score:  # network only: its guarded pose, whatever it scores

@@ -20,7 +20,7 @@ from typing import Callable, Protocol, Sequence
 import numpy as np
 
 from ..errors import InputError
-from ..render import render_strided, subsample
+from ..render import render_strided
 from .candidate import Candidate, Source, Status
 from .config import RefinerConfig
 from .context import SCORE_STRIDE, Context, Crop, croppable, make_context, make_crop
@@ -98,7 +98,7 @@ def _polish(ctx: Context, c: Candidate, cfg: PolishConfig, source: Source) -> li
     cr = ctx.crop
     ren = c.render if cfg.render_stride == SCORE_STRIDE else None
     if ren is None and np.array_equal(c.pose, cr.P0):
-        ren = subsample(cr.render, cfg.render_stride)  # the crop render made at the start
+        ren = cr.strided(cfg.render_stride)  # the crop render made at the start
     pol = polish_pose(ctx.mesh, cr.K_crop, c.pose, cr.depth_crop, cfg, ren=ren)
     return [Candidate(pol.pose, source, base=c, via="polish", weak_dofs=pol.weak_dofs)] if pol.status is PolishStatus.OK else []
 
