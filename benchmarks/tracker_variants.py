@@ -1,11 +1,11 @@
 """Compare TrackerConfig variants on the tracking benchmark's sequences (`bench/track.py`: the same
 meshes, trajectories, noise and starts for the same seed). Each sequence is rendered once; one
 tracker per variant then follows it in lockstep (every variant updates on frame k, in an order
-rotated from frame to frame, before any sees frame k + 1), so that a change in the machine's
-speed falls on all variants alike and their times compare within the run.
+rotated from frame to frame, before any sees frame k + 1), so that a change in the CPU's
+load or speed during the run falls on all variants alike and their times compare within the run.
 
-    python benchmarks/tracker_variants.py VARIANTS_JSON [SEED] [SEQUENCES] [--out=FILE.json]
-    python benchmarks/tracker_variants.py '{"default": {}, "it1": {"iterations": 1}}' 1 slow-object,occluder
+    python benchmarks/tracker_variants.py VARIANTS_JSON [--seed S] [--sequences A,B] [--out FILE.json]
+    python benchmarks/tracker_variants.py '{"default": {}, "it1": {"iterations": 1}}' --seed 1 --sequences slow-object,occluder
 
 VARIANTS_JSON maps a name to TrackerConfig keyword arguments. Per variant and sequence: the share
 of good frames (ADD(-S) < 0.1 d over the visible frames), median ADD(-S) mm, drift mm, median /
@@ -14,8 +14,8 @@ per variant the pooled figures over all sequences and the per-sequence p99 ratio
 variant (median over sequences).
 """
 
+import argparse
 import json
-import sys
 import time
 from pathlib import Path
 
@@ -26,9 +26,11 @@ from scflow2_training.bench.track import DEFAULT_SEQUENCES, frame_add_s_m, initi
 from scflow2_training.data.sequence import make_sequence, profile_sources
 
 
-def main(variants: str, seed: str = "1", sequences: str = ",".join(DEFAULT_SEQUENCES), out: str | None = None) -> dict:
+def main(variants: str, seed: int = 1, sequences: str = ",".join(DEFAULT_SEQUENCES), out: str | None = None) -> dict:
     configs = {name: TrackerConfig(**kw) for name, kw in json.loads(variants).items()}
-    names, seed = sequences.split(","), int(seed)
+    if not configs:
+        raise SystemExit("VARIANTS_JSON names no variant: give at least one, e.g. '{\"default\": {}}'")
+    names = sequences.split(",")
     refiner = PoseRefiner.from_onnx(default_model_dir())
     results: dict = {v: {} for v in configs}
     for name, src in zip(names, profile_sources(names, seed)):
@@ -51,6 +53,7 @@ def main(variants: str, seed: str = "1", sequences: str = ",".join(DEFAULT_SEQUE
                   f"drift {m['drift_mm']:6.2f} mm  {m['median_ms']:5.1f} / {m['p99_ms']:5.1f} ms"
                   + (f"  lost after {m['frames_to_lost']}  confident wrong {m['confident_wrong_hidden']}"
                      if "frames_to_lost" in m else ""), flush=True)
+        del frames, trackers, recs  # ~0.7 GB of rendered frames a sequence: gone before the next renders
     first = next(iter(configs))
     print("\nvariant       good (all seq)  sequences >= 98 %  median ms  worst p99 ms  p99 / first (median)")
     for v, per in results.items():
@@ -67,6 +70,10 @@ def main(variants: str, seed: str = "1", sequences: str = ",".join(DEFAULT_SEQUE
 
 
 if __name__ == "__main__":
-    args = [a for a in sys.argv[1:] if not a.startswith("--out")]
-    out_arg = next((a.split("=", 1)[1] for a in sys.argv[1:] if a.startswith("--out=")), None)
-    main(*args, out=out_arg)
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("variants", help="JSON: variant name -> TrackerConfig keyword arguments (the first is the reference)")
+    p.add_argument("--seed", type=int, default=1, help="the sequences' seed (default 1)")
+    p.add_argument("--sequences", default=",".join(DEFAULT_SEQUENCES), help="comma-separated profiles (default: all seven)")
+    p.add_argument("--out", default=None, help="write the figures as JSON here")
+    a = p.parse_args()
+    main(a.variants, a.seed, a.sequences, a.out)

@@ -103,12 +103,15 @@ def test_grid_flow_is_crop_flow_over_stride(bumpy_mesh, K_vga):
     assert scaled_box(box, 8).size == 16
 
 
-def test_a_lazy_crop_has_the_eager_crops_status_and_renders(bumpy_mesh, K_vga):
+def test_a_lazy_crop_has_the_eager_crops_status_and_renders(bumpy_mesh, K_vga, monkeypatch):
     """make_crop(lazy=True) renders the full crop only when read, and gives the status, strided
-    renders and network inputs of the eager crop; NO_DEPTH included (depth only far from the object)."""
+    renders and network inputs of the eager crop: OK, NO_DEPTH (depth only far from the object),
+    OUT_OF_IMAGE, and OK decided on the full render when the strided one shows no depth near it."""
+    from scflow2.refine import context
     from scflow2.refine.candidate import Status
     from scflow2.refine.context import Frame, make_crop
-    from scflow2.render import subsample
+    from scflow2.refine.inputs import CropInputs
+    from scflow2.render import RenderResult, subsample
 
     T = make_pose(so3_exp([0.2, 0.1, 0.3]), [0.03, -0.02, 0.6])
     ren = render(bumpy_mesh, K_vga, T, (480, 640))
@@ -120,12 +123,22 @@ def test_a_lazy_crop_has_the_eager_crops_status_and_renders(bumpy_mesh, K_vga):
         eager = make_crop(Frame(rgb, depth, K_vga), bumpy_mesh, T, 1.1, 128, 8)
         lazy = make_crop(Frame(rgb, depth, K_vga), bumpy_mesh, T, 1.1, 128, 8, lazy=True)
         assert eager.status is lazy.status is status
-        assert ("render" in lazy.__dict__) is (status is Status.NO_DEPTH)  # decided on the strided render when it can be
+        assert ("_render" in lazy.__dict__) is (status is Status.NO_DEPTH)  # decided on the strided render when it can be
         for s in (2, 4):
             a, b = eager.strided(s), lazy.strided(s)
-            np.testing.assert_array_equal(a.mask, b.mask)
-            np.testing.assert_allclose(a.depth, b.depth, rtol=1e-6)
-        np.testing.assert_array_equal(subsample(lazy.render, 2).mask, lazy.strided(2).mask)
-        for k in ("real_rgb", "real_xyz", "ren_rgb", "ren_xyz"):
-            np.testing.assert_array_equal(getattr(eager.inputs, k), getattr(lazy.inputs, k))
+            for k in ("mask", "depth", "xyz_obj", "normals_cam"):
+                np.testing.assert_array_equal(getattr(a, k), getattr(b, k))
+        np.testing.assert_array_equal(subsample(lazy.render, 2).depth, lazy.strided(2).depth)
+        assert lazy.strided(1) is lazy.render
+        for f in CropInputs.__dataclass_fields__:
+            np.testing.assert_array_equal(getattr(eager.inputs, f), getattr(lazy.inputs, f))
         np.testing.assert_array_equal(eager.grid_real_depth, lazy.grid_real_depth)
+    off = make_pose(np.eye(3), [2.0, 0.0, 0.6])  # in front of the camera, outside the image
+    for lazy_flag in (False, True):
+        c = make_crop(Frame(rgb, seen, K_vga), bumpy_mesh, off, 1.1, 128, 8, lazy=lazy_flag)
+        assert c.status is Status.OUT_OF_IMAGE and ("_render" in c.__dict__) is not lazy_flag and not c._strided
+    # the strided render shows no hit near valid depth, the full one does: the full render decides (OK)
+    blank = lambda *a, **k: RenderResult(*(np.zeros((64, 64), bool) if i == 2 else np.zeros((64, 64)) for i in range(7)))  # noqa: E731
+    monkeypatch.setattr(context, "render_strided", blank)
+    c = make_crop(Frame(rgb, seen, K_vga), bumpy_mesh, T, 1.1, 128, 8, lazy=True)
+    assert c.status is Status.OK and "_render" in c.__dict__

@@ -14,7 +14,7 @@ from scflow2.demo import DEMO_K, bundled_mesh, pose_errors
 from scflow2.geometry.se3 import make_pose, se3_exp, se3_log, so3_exp
 from scflow2.metrics import adds
 from scflow2.refine.inputs import crop_inputs
-from scflow2.render import Appearance, Light, PreparedMesh, render_scene
+from scflow2.render import Appearance, Light, PreparedMesh, render, render_scene
 from scflow2.track import _Track
 
 K_QVGA = np.diag([0.5, 0.5, 1.0]) @ DEMO_K  # 320 x 240: a quarter of the pixels to render
@@ -209,8 +209,9 @@ def test_the_network_runs_only_where_the_polished_prediction_scores_low(refiner,
     network never builds the network's inputs."""
     from scflow2.refine import context
 
-    built = []
+    built, shaded = [], []  # the network's inputs, and the crop's full (shaded) renders
     monkeypatch.setattr(context, "crop_inputs", lambda *a: built.append(1) or crop_inputs(*a))
+    monkeypatch.setattr(context, "render", lambda *a, **k: ("light" in k and shaded.append(1)) or render(*a, **k))
     multi = MultiObjectTracker(refiner, K_QVGA, {}, TrackerConfig())
     assert [s.name for s in multi._refiner.stages(2, {})] == ["polish", "network", "polish", "register"]
     every = MultiObjectTracker(refiner, K_QVGA, {}, TrackerConfig(network_below=0.0))
@@ -218,10 +219,10 @@ def test_the_network_runs_only_where_the_polished_prediction_scores_low(refiner,
     for below, runs, polish in ((1.0, True, True), (0.01, False, True), (0.01, False, False), (1.0, True, False)):
         tracker = PoseTracker(refiner, mesh, K_QVGA, sequence[0][2], TrackerConfig(network_below=below, polish=polish))
         for rgb, depth, T in sequence[:3]:
-            built.clear()
+            built.clear(), shaded.clear()
             res = tracker.update(rgb, depth)
             assert ("network" in res.refine.timings_ms) is runs and ("polish" in res.refine.timings_ms) is polish
-            assert len(built) == runs
+            assert len(built) == len(shaded) == runs
             if polish or runs:  # (neither: the prediction is returned unrefined)
                 assert res.status is TrackStatus.TRACKING and pose_errors(mesh, res.pose, T)["add_mm"] < (3.0 if polish else 8.0)
 

@@ -158,7 +158,7 @@ class _FrameRefiner(PoseRefiner):
     def __init__(self, folder, graphs, manifest, config: RefinerConfig, network_below: float):
         super().__init__(folder, graphs, manifest, config)
         self.network_below = network_below
-        self.lazy_crops = network_below > 0  # a frame without the network needs no full render
+        self.lazy_crops = 0 < network_below < 1  # a frame without the network needs no full render
 
     def stages(self, n_iter: int, timings: dict) -> tuple[Stage, ...]:
         stages = super().stages(n_iter, timings)  # (network, polish, ...); network alone without select_by_score

@@ -151,7 +151,7 @@ def track_frames(seq: RgbdSequence, frames: Sequence, src: MeshSource, refiner: 
     """A PoseTracker with config over seq's rendered frames from initial_pose -> per-frame lists
     {add_s_mm, adds_mm, status, score, ms, weak_dofs}."""
     tracker = PoseTracker(refiner, seq.mesh, seq.K, initial_pose(seq, seed), config)
-    kept, ms = [], []  # per frame (pose, status, score, weak_dofs): the TrackResult itself holds its renders
+    kept, ms = [], []  # per frame (pose, status, score, weak_dofs), not the TrackResult with its RefineResult
     for fr in frames:
         t0 = time.perf_counter()
         r = tracker.update(fr.rgb, fr.depth)

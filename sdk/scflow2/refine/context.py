@@ -1,6 +1,6 @@
 """What a stage may read about one object in one frame: the frame, the prepared mesh, the crop
 made at the start pose (ARCHITECTURE section 2, steps 1-3) and the scorer. Built once; stages do
-not change it.
+not change it (a crop keeps its network inputs and, when lazy, its full render once first read).
 
 Conventions: poses (4, 4) float64 T_cam_obj of the bounding-box-centred mesh, metres; K (3, 3)
 of the full image; the crop's K_crop = A K (crop.py).
@@ -9,7 +9,6 @@ of the full image; the crop's K_crop = A K (crop.py).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from functools import cached_property
 from typing import Callable
 
 import numpy as np
@@ -34,6 +33,15 @@ class Frame:
     K: np.ndarray
 
 
+def _kept(obj, name: str, make: Callable):
+    """obj.__dict__[name], made by make() on first use (per instance, without functools.cached_property's
+    class-wide lock, which would make threads refining different crops wait on each other)."""
+    d = obj.__dict__
+    if name not in d:
+        d[name] = make()
+    return d[name]
+
+
 @dataclass(frozen=True, eq=False)
 class Crop:
     """The crop at pose P0. status: OK, or why it cannot be refined (OUT_OF_IMAGE, NOT_VISIBLE,
@@ -52,36 +60,38 @@ class Crop:
     mesh: PreparedMesh = field(repr=False)
     make_render: Callable[[], RenderResult] = field(repr=False)  # -> the shaded (S, S) render at P0
     rgb_crop: Callable[[], np.ndarray] = field(repr=False)  # -> (S, S, 3) uint8, the observed RGB in the crop
-    radius: float = 0.0  # the object's radius, metres
-    stride: int = 1
-    _strided: dict = field(default_factory=dict, repr=False)  # render stride -> RenderResult, while `render` is not made
+    radius: float  # the object's radius, metres
+    stride: int  # the network's grid stride
+    _strided: dict = field(default_factory=dict, repr=False)  # render stride -> a lazy crop's own strided render
 
-    @cached_property
+    @property
     def render(self) -> RenderResult:
         """The crop render at P0 (shaded, full size)."""
-        return self.make_render()
+        return _kept(self, "_render", self.make_render)
 
     def strided(self, s: int) -> RenderResult:
         """The render at P0 at every s-th crop pixel: a lazy crop's own strided render (the same
-        pixels as `render`, render_strided), else `render` subsampled."""
+        pixels as `render`, render_strided, kept once made), else `render` subsampled."""
         if s in self._strided:
             return self._strided[s]
-        if "render" in self.__dict__:
+        if "_render" in self.__dict__ or s == 1:
             return subsample(self.render, s)
-        half = self._strided.get(2) if s % 2 == 0 else None
-        self._strided[s] = subsample(half, s // 2) if half is not None else render_strided(
+        base = next((k for k in sorted(self._strided, reverse=True) if s % k == 0), None)
+        self._strided[s] = subsample(self._strided[base], s // base) if base else render_strided(
             self.mesh, self.K_crop, self.P0, self.depth_crop.shape, s)
         return self._strided[s]
 
-    @cached_property
+    @property
     def inputs(self) -> CropInputs:
-        ren = self.render
-        return crop_inputs(self.rgb_crop(), self.depth_crop, ren.rgb, ren.depth, ren.mask, self.K_crop, self.P0[:3, 3],
-                           self.radius)
+        def make():
+            ren = self.render
+            return crop_inputs(self.rgb_crop(), self.depth_crop, ren.rgb, ren.depth, ren.mask, self.K_crop,
+                               self.P0[:3, 3], self.radius)
+        return _kept(self, "_inputs", make)
 
-    @cached_property
+    @property
     def grid_real_depth(self) -> np.ndarray:
-        return grid_depth_from_crop(self.inputs.real_depth_masked, self.stride)
+        return _kept(self, "_grid_real_depth", lambda: grid_depth_from_crop(self.inputs.real_depth_masked, self.stride))
 
     @property
     def runs_network(self) -> bool:
@@ -100,7 +110,7 @@ def make_crop(frame: Frame, mesh: PreparedMesh, P0: np.ndarray, rho: float, size
     depth_crop = warp_depth(frame.depth, box)
     make_render = lambda: render(mesh, K_crop, P0, (size, size), light=Light(), background=0.5)  # noqa: E731
     full = None if lazy else make_render()
-    half = render_strided(mesh, K_crop, P0, (size, size), SCORE_STRIDE) if lazy else None
+    half = None
     status = Status.OK
     if not box.overlaps(*frame.rgb.shape[:2]):
         status = Status.OUT_OF_IMAGE
@@ -108,7 +118,8 @@ def make_crop(frame: Frame, mesh: PreparedMesh, P0: np.ndarray, rho: float, size
         status = Status.NOT_VISIBLE
     else:
         valid = depth_crop > 0
-        if half is not None:  # the strided render's hits are the full render's: valid depth near them decides
+        if lazy:  # the strided render's hits are the full render's: valid depth near them decides
+            half = render_strided(mesh, K_crop, P0, (size, size), SCORE_STRIDE)
             some = np.zeros_like(valid)
             some[::SCORE_STRIDE, ::SCORE_STRIDE] = half.mask
             full = None if np.any(input_mask(some) & valid) else make_render()
@@ -117,7 +128,7 @@ def make_crop(frame: Frame, mesh: PreparedMesh, P0: np.ndarray, rho: float, size
     crop = Crop(P0, status, K_crop, K_grid, depth_crop, grid.xyz_obj, grid.mask, grid.depth, mesh, make_render,
                 lambda: warp_rgb(frame.rgb, box), mesh.diameter / 2, stride, {} if half is None else {SCORE_STRIDE: half})
     if full is not None:
-        crop.__dict__["render"] = full  # made already: fills the cached_property
+        crop.__dict__["_render"] = full  # made already
     return crop
 
 

@@ -52,13 +52,17 @@ def iterate(graphs: Graphs, manifest, crops: list[Crop], n_iter: int, runs: list
     """One pass for a batch of crops: appends each iteration's pose (and confidence) to runs. With
     diameters ((B,) metres), an object leaves the batch once its update has converged."""
     t0 = time.perf_counter()
-    enc = graphs.encode(*(_stack([getattr(c.inputs, k) for c in crops]) for k in ("real_rgb", "real_xyz", "ren_rgb", "ren_xyz")))
+    inputs = [(c.inputs, c.grid_real_depth) for c in crops]  # made on first read: crop preparation, not the encoder
+    t1 = time.perf_counter()
+    timings["crop_render"] = timings.get("crop_render", 0.0) + t1 - t0
+    t0 = t1
+    enc = graphs.encode(*(_stack([getattr(i, k) for i, _ in inputs]) for k in ("real_rgb", "real_xyz", "ren_rgb", "ren_xyz")))
     timings["encoder"] = timings.get("encoder", 0.0) + time.perf_counter() - t0
     B, g = len(crops), manifest.grid
     P0 = np.stack([c.P0 for c in crops])
     P = P0.copy()
     fixed = {"ren_depth": _stack([c.grid_ren_depth[None] for c in crops]),
-             "real_depth": _stack([c.grid_real_depth[None] for c in crops]),
+             "real_depth": _stack([d[None] for _, d in inputs]),
              "grid_mask": _stack([c.grid_mask[None] for c in crops]), "K_grid": _stack([c.K_grid for c in crops]),
              "corr0": enc.corr[0], "corr1": enc.corr[1], "corr2": enc.corr[2], "inp": enc.inp}
     h, ae = enc.h0, np.zeros((B, manifest.ae_dim, g, g), np.float32)
