@@ -16,13 +16,12 @@ variant (median over sequences).
 
 import argparse
 import json
-import time
 from pathlib import Path
 
 import numpy as np
 
-from scflow2 import PoseRefiner, PoseTracker, TrackerConfig, default_model_dir
-from scflow2_training.bench.track import DEFAULT_SEQUENCES, frame_add_s_m, initial_pose, render_frames, sequence_metrics
+from scflow2 import PoseRefiner, TrackerConfig, default_model_dir
+from scflow2_training.bench.track import DEFAULT_SEQUENCES, render_frames, sequence_metrics, track_lockstep
 from scflow2_training.data.sequence import make_sequence, profile_sources
 
 
@@ -36,24 +35,16 @@ def main(variants: str, seed: int = 1, sequences: str = ",".join(DEFAULT_SEQUENC
     for name, src in zip(names, profile_sources(names, seed)):
         seq = make_sequence(src.mesh, name, 300, seed, name=name)
         frames, _ = render_frames(seq)
-        trackers = {v: PoseTracker(refiner, seq.mesh, seq.K, initial_pose(seq, seed), c) for v, c in configs.items()}
-        recs = {v: ([], []) for v in configs}  # ((pose, status) per frame, ms)
-        for i, fr in enumerate(frames):
-            order = list(configs)[i % len(configs):] + list(configs)[:i % len(configs)]
-            for v in order:
-                t0 = time.perf_counter()
-                res = trackers[v].update(fr.rgb, fr.depth)
-                recs[v][0].append((res.pose, res.status.value))
-                recs[v][1].append((time.perf_counter() - t0) * 1e3)
-        for v, (res, ms) in recs.items():
-            add_s = np.array([frame_add_s_m(src, T, fr.T_cam_obj) for (T, _), fr in zip(res, frames)])
-            results[v][name] = sequence_metrics(add_s, seq.mesh.diameter, seq.hidden, [st for _, st in res], ms)
+        recs = track_lockstep(seq, frames, src, refiner, configs, seed)
+        for v, rec in recs.items():
+            results[v][name] = sequence_metrics(np.asarray(rec["add_s_mm"]) / 1e3, seq.mesh.diameter, seq.hidden,
+                                                rec["status"], rec["ms"])
             m = results[v][name]
             print(f"{name:14s} {v:12s} good {100 * m['share_good']:5.1f} %  median {m['median_add_s_mm']:5.1f} mm  "
                   f"drift {m['drift_mm']:6.2f} mm  {m['median_ms']:5.1f} / {m['p99_ms']:5.1f} ms"
                   + (f"  lost after {m['frames_to_lost']}  confident wrong {m['confident_wrong_hidden']}"
                      if "frames_to_lost" in m else ""), flush=True)
-        del frames, trackers, recs  # ~0.7 GB of rendered frames a sequence: gone before the next renders
+        del frames, recs  # ~0.7 GB of rendered frames a sequence: gone before the next renders
     first = next(iter(configs))
     print("\nvariant       good (all seq)  sequences >= 98 %  median ms  worst p99 ms  p99 / first (median)")
     for v, per in results.items():

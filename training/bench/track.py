@@ -150,18 +150,29 @@ def track_frames(seq: RgbdSequence, frames: Sequence, src: MeshSource, refiner: 
                  seed: int, bar=None) -> dict:
     """A PoseTracker with config over seq's rendered frames from initial_pose -> per-frame lists
     {add_s_mm, adds_mm, status, score, ms, weak_dofs}."""
-    tracker = PoseTracker(refiner, seq.mesh, seq.K, initial_pose(seq, seed), config)
-    kept, ms = [], []  # per frame (pose, status, score, weak_dofs), not the TrackResult with its RefineResult
-    for fr in frames:
-        t0 = time.perf_counter()
-        r = tracker.update(fr.rgb, fr.depth)
-        ms.append(round((time.perf_counter() - t0) * 1e3, 2))
-        kept.append((r.pose, r.status.value, round(float(r.score), 4), r.weak_dofs))
+    return track_lockstep(seq, frames, src, refiner, {"": config}, seed, bar)[""]
+
+
+def track_lockstep(seq: RgbdSequence, frames: Sequence, src: MeshSource, refiner: PoseRefiner,
+                   configs: dict[str, TrackerConfig], seed: int, bar=None) -> dict[str, dict]:
+    """One PoseTracker per config over the same frames in lockstep (each updates on frame k, in
+    an order rotated from frame to frame, before any sees frame k + 1: a drift in CPU load falls
+    on all alike) -> {name: track_frames' per-frame lists}."""
+    names = list(configs)
+    trackers = {v: PoseTracker(refiner, seq.mesh, seq.K, initial_pose(seq, seed), configs[v]) for v in names}
+    kept = {v: [] for v in names}  # per frame (pose, status, score, weak_dofs, ms), not the TrackResult
+    for i, fr in enumerate(frames):
+        for v in names[i % len(names):] + names[:i % len(names)]:
+            t0 = time.perf_counter()
+            r = trackers[v].update(fr.rgb, fr.depth)
+            kept[v].append((r.pose, r.status.value, round(float(r.score), 4), r.weak_dofs,
+                            round((time.perf_counter() - t0) * 1e3, 2)))
         if bar is not None:
             bar.update(1)
-    return {"add_s_mm": [round(frame_add_s_m(src, k[0], fr.T_cam_obj) * 1e3, 3) for k, fr in zip(kept, frames)],
-            "adds_mm": [round(adds(src.points, k[0], fr.T_cam_obj) * 1e3, 3) for k, fr in zip(kept, frames)],
-            "status": [k[1] for k in kept], "score": [k[2] for k in kept], "ms": ms, "weak_dofs": [k[3] for k in kept]}
+    return {v: {"add_s_mm": [round(frame_add_s_m(src, k[0], fr.T_cam_obj) * 1e3, 3) for k, fr in zip(ks, frames)],
+                "adds_mm": [round(adds(src.points, k[0], fr.T_cam_obj) * 1e3, 3) for k, fr in zip(ks, frames)],
+                "status": [k[1] for k in ks], "score": [k[2] for k in ks], "weak_dofs": [k[3] for k in ks],
+                "ms": [k[4] for k in ks]} for v, ks in kept.items()}
 
 
 def run_sequence(seq: RgbdSequence, src: MeshSource, refiner: PoseRefiner, config: TrackerConfig, icp: IcpMethod | None,

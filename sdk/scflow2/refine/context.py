@@ -58,16 +58,14 @@ class Crop:
     grid_mask: np.ndarray
     grid_ren_depth: np.ndarray
     mesh: PreparedMesh = field(repr=False)
-    make_render: Callable[[], RenderResult] = field(repr=False)  # -> the shaded (S, S) render at P0
     rgb_crop: Callable[[], np.ndarray] = field(repr=False)  # -> (S, S, 3) uint8, the observed RGB in the crop
-    radius: float  # the object's radius, metres
     stride: int  # the network's grid stride
     _strided: dict = field(default_factory=dict, repr=False)  # render stride -> a lazy crop's own strided render
 
     @property
     def render(self) -> RenderResult:
         """The crop render at P0 (shaded, full size)."""
-        return _kept(self, "_render", self.make_render)
+        return _kept(self, "_render", lambda: _crop_render(self.mesh, self.K_crop, self.P0, self.depth_crop.shape))
 
     def strided(self, s: int) -> RenderResult:
         """The render at P0 at every s-th crop pixel: a lazy crop's own strided render (the same
@@ -86,7 +84,7 @@ class Crop:
         def make():
             ren = self.render
             return crop_inputs(self.rgb_crop(), self.depth_crop, ren.rgb, ren.depth, ren.mask, self.K_crop,
-                               self.P0[:3, 3], self.radius)
+                               self.P0[:3, 3], self.mesh.diameter / 2)
         return _kept(self, "_inputs", make)
 
     @property
@@ -96,6 +94,11 @@ class Crop:
     @property
     def runs_network(self) -> bool:
         return self.status in (Status.OK, Status.NO_DEPTH)
+
+
+def _crop_render(mesh: PreparedMesh, K_crop: np.ndarray, P0: np.ndarray, size: tuple[int, int]) -> RenderResult:
+    """The shaded crop render at P0 (the network's rendered input)."""
+    return render(mesh, K_crop, P0, size, light=Light(), background=0.5)
 
 
 def make_crop(frame: Frame, mesh: PreparedMesh, P0: np.ndarray, rho: float, size: int, stride: int,
@@ -108,8 +111,7 @@ def make_crop(frame: Frame, mesh: PreparedMesh, P0: np.ndarray, rho: float, size
     K_grid = scale_intrinsics(K_crop, stride)
     grid = render(mesh, K_grid, P0, (size // stride, size // stride), shade=False)
     depth_crop = warp_depth(frame.depth, box)
-    make_render = lambda: render(mesh, K_crop, P0, (size, size), light=Light(), background=0.5)  # noqa: E731
-    full = None if lazy else make_render()
+    full = None if lazy else _crop_render(mesh, K_crop, P0, (size, size))
     half = None
     status = Status.OK
     if not box.overlaps(*frame.rgb.shape[:2]):
@@ -122,11 +124,11 @@ def make_crop(frame: Frame, mesh: PreparedMesh, P0: np.ndarray, rho: float, size
             half = render_strided(mesh, K_crop, P0, (size, size), SCORE_STRIDE)
             some = np.zeros_like(valid)
             some[::SCORE_STRIDE, ::SCORE_STRIDE] = half.mask
-            full = None if np.any(input_mask(some) & valid) else make_render()
+            full = None if np.any(input_mask(some) & valid) else _crop_render(mesh, K_crop, P0, (size, size))
         if full is not None and not np.any(input_mask(full.mask) & valid):  # the masked real depth (CropInputs) is empty
             status = Status.NO_DEPTH
-    crop = Crop(P0, status, K_crop, K_grid, depth_crop, grid.xyz_obj, grid.mask, grid.depth, mesh, make_render,
-                lambda: warp_rgb(frame.rgb, box), mesh.diameter / 2, stride, {} if half is None else {SCORE_STRIDE: half})
+    crop = Crop(P0, status, K_crop, K_grid, depth_crop, grid.xyz_obj, grid.mask, grid.depth, mesh,
+                lambda: warp_rgb(frame.rgb, box), stride, {} if half is None else {SCORE_STRIDE: half})
     if full is not None:
         crop.__dict__["_render"] = full  # made already
     return crop
