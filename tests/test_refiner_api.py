@@ -395,7 +395,7 @@ def test_the_best_refined_pose_is_polished_even_when_the_initial_one_scores_high
 
 
 def test_a_second_polish_stage_polishes_the_network_pose_not_the_polished_start(refiner, frame):
-    """The tracker's order (polish, network, polish): the input 3 mm off is polished first; the
+    """The polish-first order (network_below: polish, network, polish): the input 3 mm off is polished first; the
     network's pose, 6 mm off, scores below that polish, yet the second polish stage polishes the
     network's pose (the best not yet polished), and a stage with nothing left to polish does not run."""
     from scflow2.refine.stages import PolishStage
@@ -555,6 +555,32 @@ def test_a_time_budget_skips_the_stages_that_would_not_fit(frame):
             ref.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0, budget_ms=bad)
     with pytest.raises(InputError, match="budget_ms"):
         RefinerConfig(budget_ms=0.0)
+
+
+def test_network_below_runs_the_network_only_where_the_polished_input_scores_low(frame, monkeypatch):
+    """network_below: the input is polished first and the network runs only where that polish
+    scores below it; a call without the network builds no network inputs and no full crop render.
+    0: the network for every object, first."""
+    from scflow2.demo import pose_errors
+    from scflow2.geometry import perturb_pose
+    from scflow2.refine import context
+
+    built = []
+    monkeypatch.setattr(context, "crop_inputs", lambda *a, _f=context.crop_inputs: built.append(1) or _f(*a))
+    T0 = perturb_pose(frame.T_init, 3.0, 0.003, np.random.default_rng(4))
+    names = lambda cfg: [s.name for s in PoseRefiner.from_onnx(scflow2.default_model_dir(), config=cfg).stages(6, {})]
+    assert names(RefinerConfig())[:3] == ["network", "polish", "register"]
+    assert names(RefinerConfig(network_below=0.8))[:4] == ["polish", "network", "polish", "register"]
+    assert names(RefinerConfig(network_below=0.8, select_by_score=False)) == ["network"]
+    for below, runs in ((0.01, False), (1.0, True)):
+        built.clear()
+        ref = PoseRefiner.from_onnx(scflow2.default_model_dir(), config=RefinerConfig(network_below=below))
+        res = ref.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0)
+        assert ("network" in res.timings_ms) is runs and len(built) == runs
+        assert res.status is Status.OK and pose_errors(frame.mesh, res.pose, frame.T_gt)["add_mm"] < 3.0
+        assert (res.chosen is Source.POLISHED_INITIAL and len(res.poses) == 1) is not runs  # (poses: the network's trajectory)
+    with pytest.raises(InputError, match="network_below"):
+        RefinerConfig(network_below=1.5)
 
 
 def test_early_stop_ends_the_iterations_once_the_update_has_converged(frame, monkeypatch):

@@ -30,7 +30,6 @@ from .errors import InputError
 from .geometry.se3 import se3_exp, se3_inverse, se3_log
 from .refine.config import MAX_ITERATIONS, RefinerConfig, setting_range, validate_settings
 from .refine.refiner import PoseRefiner, RefineResult
-from .refine.stages import NetworkStage, PolishStage, Stage
 from .render import PreparedMesh
 from .validate import MIN_DEPTH_M, check_depth, check_in_front, check_K, check_pose, check_rgb
 
@@ -79,8 +78,8 @@ class TrackerConfig:
     def refiner_config(self, base: RefinerConfig) -> RefinerConfig:
         """base (the refiner's settings) with the tracker's iterations, stages and budget."""
         off = {} if self.rescue else RESCUE_STAGES_OFF
-        return replace(base, iterations=self.iterations, polish=self.polish, budget_ms=self.budget_ms,
-                       mask_recentre_below=0.0, **off)
+        return replace(base, iterations=self.iterations, polish=self.polish, network_below=self.network_below,
+                       budget_ms=self.budget_ms, mask_recentre_below=0.0, **off)
 
 
 @dataclass(frozen=True)
@@ -148,26 +147,6 @@ class _Track:
         return out
 
 
-class _FrameRefiner(PoseRefiner):
-    """The tracker's pipeline, one crop and render per object and frame: the prediction
-    polished, then the network (from the prediction) only where that scores below network_below,
-    then the best pose's polish, then the refiner's other stages (the rescues when kept). Without
-    the polish the network runs where the prediction itself scores below network_below;
-    network_below 0: the refiner's own order (the network on every frame)."""
-
-    def __init__(self, folder, graphs, manifest, config: RefinerConfig, network_below: float):
-        super().__init__(folder, graphs, manifest, config)
-        self.network_below = network_below
-        self.lazy_crops = 0 < network_below < 1  # a frame without the network needs no full render
-
-    def stages(self, n_iter: int, timings: dict) -> tuple[Stage, ...]:
-        stages = super().stages(n_iter, timings)  # (network, polish, ...); network alone without select_by_score
-        if not self.network_below:
-            return stages
-        gated = NetworkStage(stages[0].net, below=self.network_below)
-        return (PolishStage(self.config), gated) + stages[1:] if self.config.select_by_score else (gated,)
-
-
 class MultiObjectTracker:
     """Several objects of one camera stream, all refined in one `refine_many` call per frame.
 
@@ -186,8 +165,7 @@ class MultiObjectTracker:
             raise InputError(f"config must be a TrackerConfig or None, got {type(config).__name__}.")
         self.config, self.K = config, check_K(K)
         self._source = refiner
-        self._refiner = _FrameRefiner(refiner.folder, refiner.graphs, refiner.manifest,
-                                      config.refiner_config(refiner.config), config.network_below)
+        self._refiner = PoseRefiner(refiner.folder, refiner.graphs, refiner.manifest, config.refiner_config(refiner.config))
         self._size: tuple[int, int] | None = None
         self._tracks: dict[Hashable, _Track] = {}
         for key, item in (objects or {}).items():

@@ -84,7 +84,9 @@ class RefinerConfig:
     default); passes: network passes (each re-crops at the previous pass's pose); early_stop: end
     a pass once the network's update has converged (network.CONVERGED_MOVE);
     select_by_score: False returns the network's guarded pose alone (no depth stages);
-    polish: the depth polish; register_below: registration (nearest-neighbour ICP) of a best
+    polish: the depth polish; network_below: polish the input first and run the network only where
+    that scores below this (without the polish: where the input scores below it; 0: the
+    network for every object, before any polish); register_below: registration (nearest-neighbour ICP) of a best
     pose scoring below this (0: off); multistart_below: the network again from turned and
     shifted starts when the best scores below this (and a multi-start pose must reach it), if the
     network's confidence is below multistart_max_confidence (None: the model's calibrated value);
@@ -102,6 +104,7 @@ class RefinerConfig:
     guard: GuardConfig = GuardConfig()
     selection: SelectionRule = SelectionRule()
     polish: bool = True
+    network_below: float = field(default=0.0, metadata=setting_range(0.0, 1.0, " (score; 0: the network always)"))
     register_below: float = field(default=0.6, metadata=setting_range(0.0, 1.0, " (score; 0: off)"))
     multistart_below: float = field(default=0.7, metadata=setting_range(0.0, 1.0, " (score; 0: off)"))
     multistart_max_confidence: float | None = field(default=None, metadata=setting_range(0.0, 1.0, optional=True))

@@ -81,8 +81,6 @@ class RefineResult:
 
 
 class PoseRefiner:
-    lazy_crops = False  # the crop's full render made only when read (where the network may not run: the tracker)
-
     def __init__(self, folder: Path, graphs: Graphs, manifest, config: RefinerConfig):
         self.folder, self.graphs, self.manifest, self.config = Path(folder), graphs, manifest, config
         if manifest.pose_update not in POSE_UPDATE_MODES:
@@ -96,6 +94,7 @@ class PoseRefiner:
         ms = config.multistart_max_confidence  # likewise the multi-start's confidence gate
         self.multistart_max_confidence = ms if ms is not None else manifest.multistart_max_confidence
         self.guard = g if config.select_by_score else replace(g, override_score=None)  # network only: no depth override
+        self.lazy_crops = 0 < config.network_below < 1  # a crop's full render only when read: the network may not run
 
     @classmethod
     def from_onnx(cls, folder, providers=None, threads: int | None = None, config: RefinerConfig = RefinerConfig()):
@@ -130,9 +129,11 @@ class PoseRefiner:
         """The ordered stages of one refine call (n_iter network iterations)."""
         cfg, m = self.config, self.manifest
         net = Network(self.graphs, m, cfg, n_iter, timings)
+        network = NetworkStage(net, below=cfg.network_below or None)
         if not cfg.select_by_score:
-            return (NetworkStage(net),)
-        head = (NetworkStage(net), PolishStage(cfg), RegisterStage(cfg))
+            return (network,)
+        first = (PolishStage(cfg),) if cfg.network_below else ()  # the input's polish decides whether the network runs
+        head = first + (network, PolishStage(cfg), RegisterStage(cfg))
         turn = (TurnStage(cfg),) if cfg.turn_below else ()
         rescues = ((MultiStartStage(net, self.judge, self.multistart_max_confidence),) if cfg.multistart_below else ()) + turn
         relocate = (RelocateStage(cfg, n_iter, head + turn, self.run_stages, m.crop_size, m.stride),) if cfg.relocate_below else ()
