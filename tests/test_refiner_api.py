@@ -92,6 +92,19 @@ def test_config_iterations_zero_means_zero(frame):
     assert len(res.poses) == 1 and np.allclose(res.pose, frame.T_init)
 
 
+def test_providers_are_names_or_name_and_options_pairs(frame):
+    """providers as onnxruntime takes them; anything else, or a provider this onnxruntime lacks,
+    fails at load with a message naming it."""
+    ref = PoseRefiner.from_onnx(scflow2.default_model_dir(),
+                                providers=[("CPUExecutionProvider", {"arena_extend_strategy": "kSameAsRequested"})])
+    assert ref.refine(frame.rgb, frame.depth, frame.K, frame.mesh, frame.T_init).status is Status.OK
+    for bad in ([42], [("CPUExecutionProvider",)], [("CPUExecutionProvider", "fast")]):
+        with pytest.raises(ModelLoadError, match="providers entries"):
+            PoseRefiner.from_onnx(scflow2.default_model_dir(), providers=bad)
+    with pytest.raises(ModelLoadError, match="NoSuchExecutionProvider"):
+        PoseRefiner.from_onnx(scflow2.default_model_dir(), providers=[("NoSuchExecutionProvider", {})])
+
+
 def test_depth_scaled_twice_and_skewed_K_are_rejected(refiner, frame):
     with pytest.raises(InputError, match="twice"):
         refiner.refine(frame.rgb, frame.depth / 1000, frame.K, frame.mesh, frame.T_init)

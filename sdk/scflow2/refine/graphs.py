@@ -112,7 +112,11 @@ class Graphs:
                  opt_level=ort.GraphOptimizationLevel.ORT_ENABLE_ALL):
         available = ort.get_available_providers()
         providers = list(providers or ["CPUExecutionProvider"])
-        bad = [p for p in providers if p not in available]
+        for p in providers:  # as onnxruntime takes them: a name, or a (name, options) pair
+            if not (isinstance(p, str) or (isinstance(p, tuple) and len(p) == 2 and isinstance(p[0], str)
+                                           and isinstance(p[1], dict))):
+                raise ModelLoadError(f"providers entries must be names or (name, options dict) pairs, got {p!r}.")
+        bad = [n for n in (p if isinstance(p, str) else p[0] for p in providers) if n not in available]
         if bad:
             raise ModelLoadError(f"execution provider(s) {bad} are not available in this onnxruntime "
                                  f"(available: {available}); pass providers=['CPUExecutionProvider'].")

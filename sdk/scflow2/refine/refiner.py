@@ -100,7 +100,8 @@ class PoseRefiner:
     def from_onnx(cls, folder, providers=None, threads: int | None = None, config: RefinerConfig = RefinerConfig()):
         """folder: a model folder (manifest.json + three graphs); threads: None (default) = all
         sessions of the process share one onnxruntime pool of min(2, cores) threads, N = each
-        session gets its own N threads; providers: onnxruntime providers. Raises ModelLoadError."""
+        session gets its own N threads; providers: onnxruntime execution providers in order of preference,
+        names or (name, options) pairs (None: CPU). Raises ModelLoadError."""
         manifest = load_manifest(Path(folder))
         return cls(folder, Graphs(Path(folder), manifest, providers, threads), manifest, config)
 
