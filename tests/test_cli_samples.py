@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 import scflow2
+from scflow2 import InputError
 from scflow2.bop import read_results_csv
 from scflow2.cli import main as cli_main
 from scflow2.demo import sample_frame
@@ -122,7 +123,7 @@ def test_refine_bop_on_real_frame(tmp_path):
     assert (tmp_path / "ov" / "000002_000003.png").exists()
 
 
-def test_no_relocate_turns_the_relocation_off_for_refine_and_refine_bop():
+def test_no_relocate_and_network_below_set_the_refiners_config_for_refine_and_refine_bop():
     from scflow2.cli import _model, build_parser
 
     for cmd in (["refine", "--rgb", "a", "--depth", "b", "--K", "c", "--mesh", "d", "--pose", "e", "--out", "f"],
@@ -130,6 +131,10 @@ def test_no_relocate_turns_the_relocation_off_for_refine_and_refine_bop():
         on, off = build_parser().parse_args(cmd), build_parser().parse_args(cmd + ["--no-relocate"])
         assert not on.no_relocate and off.no_relocate
         assert _model(on).config.relocate_below == 0.5 and _model(off).config.relocate_below == 0.0
+        fast = build_parser().parse_args(cmd + ["--network-below", "0.8"])
+        assert _model(on).config.network_below == 0.0 and _model(fast).config.network_below == 0.8
+        with pytest.raises(InputError, match="network_below"):
+            _model(build_parser().parse_args(cmd + ["--network-below", "1.5"]))
 
 
 SAMPLES = [

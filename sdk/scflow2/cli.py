@@ -52,11 +52,18 @@ class _HelpFormatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefa
         return super()._get_help_string(action)
 
 
-def _model(args):
-    from . import PoseRefiner, RefinerConfig, default_model_dir
+def _config(args):
+    """The RefinerConfig of the refine options (--no-relocate, --network-below)."""
+    from . import RefinerConfig
 
-    config = RefinerConfig(relocate_below=0.0) if getattr(args, "no_relocate", False) else RefinerConfig()
-    return PoseRefiner.from_onnx(args.model or default_model_dir(), threads=args.threads, config=config)
+    kw = {"relocate_below": 0.0} if getattr(args, "no_relocate", False) else {}
+    return RefinerConfig(network_below=getattr(args, "network_below", 0.0), **kw)
+
+
+def _model(args):
+    from . import PoseRefiner, default_model_dir
+
+    return PoseRefiner.from_onnx(args.model or default_model_dir(), threads=args.threads, config=_config(args))
 
 
 def _exit_status(all_ok: bool, args) -> int:
@@ -141,11 +148,10 @@ def _refine_bop_engine(args):
         if args.address is not None or args.workers is not None:
             raise CliInputError("--address and --workers apply to --engine ray; add --engine ray or drop them.")
         return _model(args)
-    from . import RefinerConfig, default_model_dir
+    from . import default_model_dir
     from .engines import RayEngine
 
-    config = RefinerConfig(relocate_below=0.0) if args.no_relocate else RefinerConfig()
-    return RayEngine(args.model or default_model_dir(), config, threads=args.threads or 1, address=args.address,
+    return RayEngine(args.model or default_model_dir(), _config(args), threads=args.threads or 1, address=args.address,
                      workers=args.workers)
 
 
@@ -219,6 +225,10 @@ def _refine_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-relocate", action="store_true",
                    help="do not look for a lost object on the depth edges (RefinerConfig.relocate_below = 0): "
                         "saves ~3 refines' time for each estimate the refiner cannot place, e.g. a wrong detection")
+    p.add_argument("--network-below", type=float, default=0.0,
+                   help="polish the input first and run the network only where that scores below this "
+                        "(RefinerConfig.network_below; 0: always the network): 0.8 gives about half the median time "
+                        "for small errors, at ~0.5 AR at 10 deg / 10 mm (benchmarks/DECISIONS.md)")
     p.add_argument("--exit-zero", action="store_true",
                    help=f"exit {EXIT_OK} even when some status is not ok (default: exit {EXIT_NOT_OK} then)")
 
