@@ -1,6 +1,6 @@
 """Compare onnxruntime execution providers on the same refines: one PoseRefiner per provider, each case
-refined by all of them in turn (the order alternating from case to case, each mesh refined once by
-each before timing), so that their times compare within the run.
+refined by all of them in turn (the order rotating from case to case, each case refined once by each
+before it is timed), so that their times compare within the run.
 
     python benchmarks/providers.py CPUExecutionProvider OpenVINOExecutionProvider [--n 12] [--seed 1]
 
@@ -20,9 +20,7 @@ import numpy as np
 
 from scflow2 import PoseRefiner, default_model_dir
 from scflow2.metrics import add
-from scflow2_training.bench.frames import initial_poses, make_frames, zoo_sources
-from scflow2_training.bench.protocol import PAPER_JITTER_TAG
-from scflow2_training.data.sample import SampleConfig, jitter_pose
+from scflow2_training.bench.frames import initial_poses, make_frames, paper_jitter_pose, zoo_sources
 
 
 def main(argv=None) -> None:
@@ -33,8 +31,7 @@ def main(argv=None) -> None:
     args = p.parse_args(argv)
     frames = make_frames(zoo_sources(registry_cache=None), args.n, seed=args.seed, progress=False)
     cases = [(f"L{L}", f, T0) for L in (5, 20) for f, T0 in zip(frames, initial_poses(frames, L, args.seed))]
-    cases += [("paper", f, jitter_pose(np.random.default_rng([args.seed, PAPER_JITTER_TAG, f.index]), f.T_gt, SampleConfig()))
-              for f in frames]
+    cases += [("paper", f, paper_jitter_pose(f, args.seed)) for f in frames]
     refiners = {name: PoseRefiner.from_onnx(default_model_dir(), providers=[name]) for name in args.providers}
     names, ref = list(refiners), args.providers[0]
     rows = []  # (group, {provider: (total ms, encoder ms, iterations ms, ADD / d, pose)})

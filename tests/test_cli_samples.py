@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 
 import scflow2
-from scflow2 import InputError
 from scflow2.bop import read_results_csv
 from scflow2.cli import main as cli_main
 from scflow2.demo import sample_frame
@@ -124,7 +123,7 @@ def test_refine_bop_on_real_frame(tmp_path):
 
 
 def test_no_relocate_and_network_below_set_the_refiners_config_for_refine_and_refine_bop():
-    from scflow2.cli import _model, build_parser
+    from scflow2.cli import _config, _model, build_parser
 
     for cmd in (["refine", "--rgb", "a", "--depth", "b", "--K", "c", "--mesh", "d", "--pose", "e", "--out", "f"],
                 ["refine-bop", "--dataset", "a", "--results", "b", "--out", "c"]):
@@ -133,8 +132,11 @@ def test_no_relocate_and_network_below_set_the_refiners_config_for_refine_and_re
         assert _model(on).config.relocate_below == 0.5 and _model(off).config.relocate_below == 0.0
         fast = build_parser().parse_args(cmd + ["--network-below", "0.8"])
         assert _model(on).config.network_below == 0.0 and _model(fast).config.network_below == 0.8
-        with pytest.raises(InputError, match="network_below"):
-            _model(build_parser().parse_args(cmd + ["--network-below", "1.5"]))
+        assert _config(fast).network_below == 0.8  # (the Ray engine's workers get the same config)
+        for bad in ("1.5", "-0.1", "fast", "nan"):  # a bad flag: exit 2 before any input is read
+            with pytest.raises(SystemExit) as exit_:
+                build_parser().parse_args(cmd + ["--network-below", bad])
+            assert exit_.value.code == 2
 
 
 SAMPLES = [

@@ -92,12 +92,19 @@ def test_config_iterations_zero_means_zero(frame):
     assert len(res.poses) == 1 and np.allclose(res.pose, frame.T_init)
 
 
-def test_providers_are_names_or_name_and_options_pairs(frame):
-    """providers as onnxruntime takes them; anything else, or a provider this onnxruntime lacks,
-    fails at load with a message naming it."""
-    ref = PoseRefiner.from_onnx(scflow2.default_model_dir(),
-                                providers=[("CPUExecutionProvider", {"arena_extend_strategy": "kSameAsRequested"})])
+def test_providers_are_names_or_name_and_options_pairs(frame, monkeypatch):
+    """providers as onnxruntime takes them (options passed on to every session); anything else,
+    or a provider this onnxruntime lacks, fails at load with a message naming it."""
+    from scflow2.refine import graphs
+
+    seen, real = [], graphs.ort.InferenceSession
+    monkeypatch.setattr(graphs.ort, "InferenceSession", lambda *a, **k: seen.append(k["providers"]) or real(*a, **k))
+    pair = ("CPUExecutionProvider", {"arena_extend_strategy": "kSameAsRequested"})
+    ref = PoseRefiner.from_onnx(scflow2.default_model_dir(), providers=[pair])
+    assert seen == [[pair]] * 3
     assert ref.refine(frame.rgb, frame.depth, frame.K, frame.mesh, frame.T_init).status is Status.OK
+    with pytest.raises(ModelLoadError, match="must be a list"):
+        PoseRefiner.from_onnx(scflow2.default_model_dir(), providers="CPUExecutionProvider")
     for bad in ([42], [("CPUExecutionProvider",)], [("CPUExecutionProvider", "fast")]):
         with pytest.raises(ModelLoadError, match="providers entries"):
             PoseRefiner.from_onnx(scflow2.default_model_dir(), providers=bad)
@@ -563,6 +570,9 @@ def test_a_time_budget_skips_the_stages_that_would_not_fit(frame):
     free, none = (ref.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0, budget_ms=b) for b in (1e6, None))
     assert free.budget_skipped == () and free.chosen is none.chosen
     np.testing.assert_allclose(free.pose, none.pose, atol=1e-12)
+    gated = PoseRefiner.from_onnx(scflow2.default_model_dir(), config=RefinerConfig(network_below=0.8))
+    skipped = gated.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0, budget_ms=1.0).budget_skipped
+    assert skipped[:2] == ("polish", "network") and len(set(skipped)) == len(skipped)  # each stage named once
     for bad in (0.0, -5.0, "fast"):
         with pytest.raises(InputError, match="budget_ms"):
             ref.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0, budget_ms=bad)
@@ -570,26 +580,41 @@ def test_a_time_budget_skips_the_stages_that_would_not_fit(frame):
         RefinerConfig(budget_ms=0.0)
 
 
-def test_network_below_runs_the_network_only_where_the_polished_input_scores_low(frame, monkeypatch):
+def test_network_below_runs_the_network_only_where_the_polished_input_scores_low(refiner, frame, monkeypatch):
     """network_below: the input is polished first and the network runs only where that polish
-    scores below it; a call without the network builds no network inputs and no full crop render.
-    0: the network for every object, first."""
+    scores below it (a value between the input's score and its polish's skips it); a call
+    without the network builds no network inputs and no full crop render. 0: the network for
+    every object, first. A re-located start runs the stages ungated."""
     from scflow2.demo import pose_errors
     from scflow2.geometry import perturb_pose
     from scflow2.refine import context
+    from scflow2.refine.stages import PolishStage, RelocateStage
 
-    built = []
+    built, shaded = [], []  # the network's inputs, and the crop's full (shaded) renders
     monkeypatch.setattr(context, "crop_inputs", lambda *a, _f=context.crop_inputs: built.append(1) or _f(*a))
+    monkeypatch.setattr(context, "render", lambda *a, _f=context.render, **k: ("light" in k and shaded.append(1)) or _f(*a, **k))
     T0 = perturb_pose(frame.T_init, 3.0, 0.003, np.random.default_rng(4))
-    names = lambda cfg: [s.name for s in PoseRefiner.from_onnx(scflow2.default_model_dir(), config=cfg).stages(6, {})]
-    assert names(RefinerConfig())[:3] == ["network", "polish", "register"]
-    assert names(RefinerConfig(network_below=0.8))[:4] == ["polish", "network", "polish", "register"]
-    assert names(RefinerConfig(network_below=0.8, select_by_score=False)) == ["network"]
-    for below, runs in ((0.01, False), (1.0, True)):
-        built.clear()
-        ref = PoseRefiner.from_onnx(scflow2.default_model_dir(), config=RefinerConfig(network_below=below))
-        res = ref.refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0)
-        assert ("network" in res.timings_ms) is runs and len(built) == runs
+    ctx = _context(refiner, frame, _centred(refiner, frame, T0))
+    sel = Selection.start(ctx.score(Candidate(ctx.initial, Source.INITIAL)))
+    polished = _propose(refiner, ctx, sel, PolishStage(refiner.config).run_one(ctx, sel)).best
+    assert polished.source is Source.POLISHED_INITIAL and polished.score > sel.best.score + 0.01
+    between = round((sel.best.score + polished.score) / 2, 4)
+
+    def make(**kw):
+        return PoseRefiner.from_onnx(scflow2.default_model_dir(), config=RefinerConfig(**kw))
+
+    names = lambda ref: [s.name for s in ref.stages(6, {})]
+    assert names(make())[:3] == ["network", "polish", "register"]
+    fast = make(network_below=0.8)
+    assert names(fast) == ["polish", "network", "polish", "register", "multistart", "turn", "relocate"]
+    assert [s.name for s in next(s for s in fast.stages(6, {}) if isinstance(s, RelocateStage)).sub_stages] == \
+        ["network", "polish", "register", "turn"]
+    assert names(make(network_below=0.8, select_by_score=False)) == ["network"]
+    assert (make().lazy_crops, fast.lazy_crops, make(network_below=1.0).lazy_crops) == (False, True, False)
+    for below, runs in ((between, False), (1.0, True)):
+        built.clear(), shaded.clear()
+        res = make(network_below=below).refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0)
+        assert ("network" in res.timings_ms) is runs and len(built) == len(shaded) == runs
         assert res.status is Status.OK and pose_errors(frame.mesh, res.pose, frame.T_gt)["add_mm"] < 3.0
         assert (res.chosen is Source.POLISHED_INITIAL and len(res.poses) == 1) is not runs  # (poses: the network's trajectory)
     with pytest.raises(InputError, match="network_below"):

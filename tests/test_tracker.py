@@ -201,6 +201,9 @@ def test_tracker_settings_become_a_refiner_config():
     assert cfg.mask_recentre_below == 0.0 and cfg.guard == base.guard and cfg.rho == base.rho
     kept = TrackerConfig(rescue=True).refiner_config(base)
     assert (kept.relocate_below, kept.multistart_below) == (base.relocate_below, base.multistart_below)
+    assert cfg.network_below == TrackerConfig().network_below
+    for below in (0.0, 0.7):  # the tracker's own, whatever the refiner's
+        assert TrackerConfig(network_below=below).refiner_config(RefinerConfig(network_below=0.5)).network_below == below
 
 
 def test_the_network_runs_only_where_the_polished_prediction_scores_low(refiner, mesh, sequence, monkeypatch):

@@ -220,15 +220,27 @@ def _model_args(p: argparse.ArgumentParser) -> None:
                                                                 "default_iterations)")
 
 
+def _score(text: str) -> float:
+    """argparse type: a score in [0, 1]."""
+    try:
+        v = float(text)
+    except ValueError:
+        v = float("nan")
+    if not 0.0 <= v <= 1.0:
+        raise argparse.ArgumentTypeError(f"must be a score in [0, 1], got {text!r}")
+    return v
+
+
 def _refine_args(p: argparse.ArgumentParser) -> None:
     _model_args(p)
     p.add_argument("--no-relocate", action="store_true",
                    help="do not look for a lost object on the depth edges (RefinerConfig.relocate_below = 0): "
                         "saves ~3 refines' time for each estimate the refiner cannot place, e.g. a wrong detection")
-    p.add_argument("--network-below", type=float, default=0.0,
+    p.add_argument("--network-below", type=_score, default=0.0,
                    help="polish the input first and run the network only where that scores below this "
-                        "(RefinerConfig.network_below; 0: always the network): 0.8 gives about half the median time "
-                        "for small errors, at ~0.5 AR at 10 deg / 10 mm (benchmarks/DECISIONS.md)")
+                        "(RefinerConfig.network_below; 0: always the network): 0.8 takes a third to a half of the median "
+                        "time for errors up to 10 deg / 10 mm, and loses ~0.5 BOP AR at 10 deg / 10 mm "
+                        "(benchmarks/DECISIONS.md, RESULTS.md)")
     p.add_argument("--exit-zero", action="store_true",
                    help=f"exit {EXIT_OK} even when some status is not ok (default: exit {EXIT_NOT_OK} then)")
 

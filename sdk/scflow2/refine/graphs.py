@@ -111,6 +111,8 @@ class Graphs:
     def __init__(self, folder: Path, manifest: Manifest, providers=None, threads: int | None = None,
                  opt_level=ort.GraphOptimizationLevel.ORT_ENABLE_ALL):
         available = ort.get_available_providers()
+        if isinstance(providers, (str, tuple)):
+            raise ModelLoadError(f"providers must be a list (of names or (name, options) pairs), got {providers!r}.")
         providers = list(providers or ["CPUExecutionProvider"])
         for p in providers:  # as onnxruntime takes them: a name, or a (name, options) pair
             if not (isinstance(p, str) or (isinstance(p, tuple) and len(p) == 2 and isinstance(p[0], str)

@@ -130,14 +130,15 @@ class PoseRefiner:
         """The ordered stages of one refine call (n_iter network iterations)."""
         cfg, m = self.config, self.manifest
         net = Network(self.graphs, m, cfg, n_iter, timings)
-        network = NetworkStage(net, below=cfg.network_below or None)
+        gated = NetworkStage(net, below=cfg.network_below or None)
         if not cfg.select_by_score:
-            return (network,)
-        first = (PolishStage(cfg),) if cfg.network_below else ()  # the input's polish decides whether the network runs
-        head = first + (network, PolishStage(cfg), RegisterStage(cfg))
+            return (gated,)
+        core = (NetworkStage(net), PolishStage(cfg), RegisterStage(cfg))
+        # network_below: the input's polish decides whether the network runs (a re-located start, scoring low, needs no gate)
+        head = (PolishStage(cfg), gated) + core[1:] if cfg.network_below else core
         turn = (TurnStage(cfg),) if cfg.turn_below else ()
         rescues = ((MultiStartStage(net, self.judge, self.multistart_max_confidence),) if cfg.multistart_below else ()) + turn
-        relocate = (RelocateStage(cfg, n_iter, head + turn, self.run_stages, m.crop_size, m.stride),) if cfg.relocate_below else ()
+        relocate = (RelocateStage(cfg, n_iter, core + turn, self.run_stages, m.crop_size, m.stride),) if cfg.relocate_below else ()
         return head + rescues + relocate
 
     def run_stages(self, ctxs: list[Context], stages: tuple[Stage, ...], traces: list[Trace] | None = None) -> list[Selection | None]:
@@ -150,7 +151,7 @@ class PoseRefiner:
             todo = [i for i, (ctx, sel) in enumerate(zip(ctxs, sels)) if sel is not None and stage.applies(ctx, sel)]
             t0 = time.perf_counter()
             fits = {i: ctxs[i].fits(stage.cost_ms, t0) for i in todo}
-            for i in [i for i in todo if not fits[i]]:
+            for i in [i for i in todo if not fits[i] and stage.name not in traces[i].skipped]:
                 traces[i].skipped.append(stage.name)  # it would not fit the budget
             todo = [i for i in todo if fits[i]]
             if not todo:
