@@ -87,10 +87,11 @@ class RefinerConfig:
     polish: the depth polish; network_below: polish the input first and run the network only where
     that scores below this (without the polish: where the input scores below it; 0: the
     network for every object, before any polish; the rescues keep their own thresholds, so
-    they can run where the network did not); register_below: registration (nearest-neighbour ICP) of a best
-    pose scoring below this (0: off); multistart_below: the network again from turned and
-    shifted starts when the best scores below this (and a multi-start pose must reach it), if the
-    network's confidence is below multistart_max_confidence (None: the model's calibrated value);
+    they can run where the network did not); register_below: registration (nearest-neighbour
+    ICP) of a best pose scoring below this (0: off); multistart_below: the network again from
+    turned and shifted starts when the best scores below this (and a multi-start pose must reach
+    it), if the network's confidence is below multistart_max_confidence (None: the model's
+    calibrated value);
     turn_below: the turn check about the mesh's principal axis below this score; relocate_below:
     without a mask, look for the object on the depth edges when the best scores below this;
     mask_recentre_below: with a mask, re-centre an initial pose whose silhouette covers less
