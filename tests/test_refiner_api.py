@@ -581,14 +581,14 @@ def test_a_time_budget_skips_the_stages_that_would_not_fit(frame):
 
 
 def test_network_below_runs_the_network_only_where_the_polished_input_scores_low(refiner, frame, monkeypatch):
-    """network_below: the input is polished first and the network runs only where that polish
-    scores below it (a value between the input's score and its polish's skips it); a call
+    """network_below: the input is given its own (cheaper) polish first and the network runs only
+    where that scores below it (a value between the input's score and its polish's skips it); a call
     without the network builds no network inputs and no full crop render. 0: the network for
     every object, first. A re-located start runs the stages ungated."""
     from scflow2.demo import pose_errors
     from scflow2.geometry import perturb_pose
     from scflow2.refine import context
-    from scflow2.refine.stages import PolishStage, RelocateStage
+    from scflow2.refine.stages import InputPolishStage, RelocateStage
 
     built, shaded = [], []  # the network's inputs, and the crop's full (shaded) renders
     monkeypatch.setattr(context, "crop_inputs", lambda *a, _f=context.crop_inputs: built.append(1) or _f(*a))
@@ -596,7 +596,7 @@ def test_network_below_runs_the_network_only_where_the_polished_input_scores_low
     T0 = perturb_pose(frame.T_init, 3.0, 0.003, np.random.default_rng(4))
     ctx = _context(refiner, frame, _centred(refiner, frame, T0))
     sel = Selection.start(ctx.score(Candidate(ctx.initial, Source.INITIAL)))
-    polished = _propose(refiner, ctx, sel, PolishStage(refiner.config).run_one(ctx, sel)).best
+    polished = _propose(refiner, ctx, sel, InputPolishStage(refiner.config).run([ctx], [sel])[0]).best
     assert polished.source is Source.POLISHED_INITIAL and polished.score > sel.best.score + 0.01
     between = round((sel.best.score + polished.score) / 2, 4)
 

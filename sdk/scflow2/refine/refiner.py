@@ -33,7 +33,7 @@ from .pose_update import POSE_UPDATE_MODES
 from .recentre import recentred_start
 from .select import Selection, guard_reason, select
 from .stages import (
-    MultiStartStage, Network, NetworkStage, PolishStage, RegisterStage, RelocateStage, Stage, TurnStage,
+    InputPolishStage, MultiStartStage, Network, NetworkStage, PolishStage, RegisterStage, RelocateStage, Stage, TurnStage,
 )
 
 CHOSEN = tuple(s.value for s in Source)  # RefineResult.chosen values
@@ -135,7 +135,7 @@ class PoseRefiner:
             return (gated,)
         core = (NetworkStage(net), PolishStage(cfg), RegisterStage(cfg))
         # network_below: the input's polish decides whether the network runs (a re-located start, scoring low, needs no gate)
-        head = (PolishStage(cfg), gated) + core[1:] if cfg.network_below else core
+        head = (InputPolishStage(cfg), gated) + core[1:] if cfg.network_below else core
         turn = (TurnStage(cfg),) if cfg.turn_below else ()
         rescues = ((MultiStartStage(net, self.judge, self.multistart_max_confidence),) if cfg.multistart_below else ()) + turn
         relocate = (RelocateStage(cfg, n_iter, core + turn, self.run_stages, m.crop_size, m.stride),) if cfg.relocate_below else ()

@@ -1,6 +1,8 @@
 """The refine stages, in the order they run. Each is a condition (`applies`) and a run that
 proposes candidates; `select.select` alone decides whether one replaces the incumbent.
 
+    (input polish: with RefinerConfig.network_below, the input's cheaper polish first, and the
+    network only where that scores below it)
     network    the network's passes from the start pose (batched over objects)
     polish     depth polish of the best candidate (and of the input, and of the best refined pose)
     register   nearest-neighbour ICP of a best pose that still scores low
@@ -134,6 +136,22 @@ class PolishStage:
             if refined is not None:
                 out += _attempt(ctx, refined, POLISH, Source.POLISHED)
         return out
+
+
+class InputPolishStage:
+    """The input's own (cheaper) polish, first: its score decides whether a gated network stage
+    runs (RefinerConfig.network_below); the polish stage after the network then does not repeat it."""
+
+    name, rescue, cost_ms = "polish", False, 5
+
+    def __init__(self, config: RefinerConfig):
+        self.cfg = config
+
+    def applies(self, ctx, sel):
+        return self.cfg.polish and not any(c.source is Source.POLISHED_INITIAL for c in sel.pool)
+
+    def run(self, ctxs, sels):
+        return [_attempt(ctx, sel.initial, INITIAL_POLISH, Source.POLISHED_INITIAL) for ctx, sel in zip(ctxs, sels)]
 
 
 def _attempt(ctx: Context, c: Candidate, cfg: PolishConfig, source: Source) -> list[Candidate]:
