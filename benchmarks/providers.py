@@ -20,7 +20,8 @@ import numpy as np
 
 from scflow2 import PoseRefiner, default_model_dir
 from scflow2.metrics import add
-from scflow2_training.bench.frames import initial_poses, make_frames, paper_jitter_pose, zoo_sources
+from scflow2_training.bench.frames import make_frames, zoo_sources
+from scflow2_training.bench.latency import PAPER, build_cases
 
 
 def main(argv=None) -> None:
@@ -30,8 +31,7 @@ def main(argv=None) -> None:
     p.add_argument("--seed", type=int, default=1, help="frame and start seed (default 1: held out)")
     args = p.parse_args(argv)
     frames = make_frames(zoo_sources(registry_cache=None), args.n, seed=args.seed, progress=False)
-    cases = [(f"L{L}", f, T0) for L in (5, 20) for f, T0 in zip(frames, initial_poses(frames, L, args.seed))]
-    cases += [("paper", f, paper_jitter_pose(f, args.seed)) for f in frames]
+    cases = [(c.label, c.frame, c.T0) for c in build_cases(frames, (5, 20), args.n, args.n, args.seed)]
     refiners = {name: PoseRefiner.from_onnx(default_model_dir(), providers=[name]) for name in args.providers}
     names, ref = list(refiners), args.providers[0]
     rows = []  # (group, {provider: (total ms, encoder ms, iterations ms, ADD / d, pose)})
@@ -48,7 +48,7 @@ def main(argv=None) -> None:
                          add(f.points, res.pose, f.T_gt) / f.diameter, res.pose)
         rows.append((group, out))
     print("group  provider                      refine ms (x first)   encoder ms (x)   iterations ms (x)   ADD<0.1d %   max |dpose|")
-    for group in ("L5", "L20", "paper"):
+    for group in ("L5", "L20", PAPER):
         rs = [o for g, o in rows if g == group]
         for name in names:
             t = np.array([[o[name][i] for i in range(4)] for o in rs])

@@ -129,7 +129,7 @@ class PolishStage:
         out = _attempt(ctx, top, POLISH, Source.POLISHED_INITIAL if top is init else Source.POLISHED)
         if top is not init:
             moved = box_motion(ctx.mesh, ctx.crop.K_crop, init.pose, top.pose)[0] > INITIAL_POLISH_MIN_MOVE * ctx.mesh.diameter
-            if moved and not any(c.source is Source.POLISHED_INITIAL for c in sel.pool):
+            if moved and not _input_polished(sel):
                 out += _attempt(ctx, init, INITIAL_POLISH, Source.POLISHED_INITIAL)
         elif init.score < self.cfg.selection.risky_floor:
             refined = next((c for c in order if c is not init and not np.array_equal(c.pose, init.pose)), None)
@@ -148,7 +148,7 @@ class InputPolishStage:
         self.cfg = config
 
     def applies(self, ctx, sel):
-        return self.cfg.polish and not any(c.source is Source.POLISHED_INITIAL for c in sel.pool)
+        return self.cfg.polish and not _input_polished(sel)
 
     def run(self, ctxs, sels):
         return [_attempt(ctx, sel.initial, INITIAL_POLISH, Source.POLISHED_INITIAL) for ctx, sel in zip(ctxs, sels)]
@@ -158,6 +158,11 @@ def _attempt(ctx: Context, c: Candidate, cfg: PolishConfig, source: Source) -> l
     """_polish, or where the polish fails a record that it was tried (score -inf: never selected,
     and not polished again by a later polish stage)."""
     return _polish(ctx, c, cfg, source) or [Candidate(c.pose, source, score=-np.inf, base=c, via="polish")]
+
+
+def _input_polished(sel: Selection) -> bool:
+    """The input's own polish is in the pool already (tried, even where it failed)."""
+    return any(c.source is Source.POLISHED_INITIAL for c in sel.pool)
 
 
 def _unpolished(sel: Selection) -> Candidate | None:
