@@ -109,3 +109,20 @@ def far_pose(frame, dx=0.25, dz=0.2):
     T[0, 3] += dx
     T[2, 3] += dz
     return T
+
+
+def _blotches(x, n):
+    """Blotches in angle about z and in height (no period a small turn could alias)."""
+    a, z = np.arctan2(x[:, 1], x[:, 0]), 100 * x[:, 2]
+    f = np.sin(5 * a + 0.7 * z) + np.sin(11 * a - 1.3 * z + 1) + np.sin(3 * a + 2.9 * z + 2)
+    return 0.5 + 0.3 * np.sign(f)[:, None] * np.array([1.0, 0.9, 0.7])
+
+
+@pytest.fixture(scope="session")
+def textured_cylinder() -> PreparedMesh:
+    """A 10 cm wide, 12 cm tall cylinder about z with blotches on it: its turn about its axis
+    leaves the depth unchanged and moves the texture."""
+    from scflow2.render import Appearance
+
+    return PreparedMesh(trimesh.creation.cylinder(radius=0.05, height=0.12, sections=96), name="textured cylinder",
+                        appearance=Appearance(albedo_fn=_blotches))

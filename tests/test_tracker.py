@@ -11,7 +11,7 @@ from scflow2 import (
     InputError, MultiObjectTracker, PoseTracker, RefinerConfig, RefineResult, Status, TrackerConfig, TrackStatus,
 )
 from scflow2.demo import DEMO_K, bundled_mesh, pose_errors
-from scflow2.geometry.se3 import make_pose, se3_exp, se3_log, so3_exp
+from scflow2.geometry.se3 import make_pose, rotation_angle_deg, se3_exp, se3_log, so3_exp
 from scflow2.metrics import adds
 from scflow2.refine.inputs import crop_inputs
 from scflow2.render import Appearance, Light, PreparedMesh, render, render_scene
@@ -233,7 +233,8 @@ def test_the_network_runs_only_where_the_polished_prediction_scores_low(refiner,
 @pytest.mark.parametrize("kw, match", [({"damping": 1.5}, "damping"), ({"lost_after": 0}, "lost_after"),
                                        ({"iterations": -1}, "iterations"), ({"min_score": float("nan")}, "min_score"),
                                        ({"network_below": 2.0}, "network_below"), ({"budget_ms": 0.0}, "budget_ms"),
-                                       ({"polish": "yes"}, "polish"), ({"lost_after": 2.5}, "lost_after")])
+                                       ({"polish": "yes"}, "polish"), ({"lost_after": 2.5}, "lost_after"),
+                                       ({"flow": 1}, "flow")])
 def test_config_is_validated(kw, match):
     with pytest.raises(InputError, match=match):
         TrackerConfig(**kw)
@@ -280,6 +281,29 @@ def test_a_turn_the_depth_cannot_see_is_reported(refiner, table):
         assert res.status is TrackStatus.TRACKING
         assert res.weak_dofs == res.refine.weak_dofs >= 1 and "cannot observe" in res.message, k
         assert adds(cyl.sample_points, res.pose, T) < 0.003
+
+
+def test_the_flow_follows_a_turn_the_depth_cannot_see(refiner, table, textured_cylinder):
+    """The same turn on a textured cylinder: with the flow (TrackerConfig.flow) the track turns
+    with the texture; without it the pose stays where the depth leaves it."""
+    K, size = DEMO_K, (480, 640)
+    axis_cam = make_pose(so3_exp([1.2, 0.0, 0.0]), [0.0, 0.0, 0.6])
+    poses = [axis_cam @ make_pose(so3_exp([0, 0, np.radians(3.0 * k)]), [0, 0, 0]) for k in range(6)]
+    light = Light(direction=(0.3, -0.5, -0.8), ambient=0.5, diffuse=0.5)
+    frames = []
+    for k, T in enumerate(poses):
+        r = render_scene([(textured_cylinder, T), table], K, size, light=light)
+        rng = np.random.default_rng(k)
+        rgb = np.clip(r.rgb * 255 + rng.normal(0, 2, r.rgb.shape), 0, 255).astype(np.uint8)
+        frames.append((rgb, np.where(r.mask, r.depth + rng.normal(0, 0.001, r.depth.shape), 0).astype(np.float32)))
+    turn = {}
+    for flow in (True, False):
+        tracker = PoseTracker(refiner, textured_cylinder, K, poses[0], TrackerConfig(flow=flow))
+        for rgb, depth in frames:
+            res = tracker.update(rgb, depth)
+            assert res.status is TrackStatus.TRACKING and res.weak_dofs >= 1
+        turn[flow] = rotation_angle_deg(res.pose[:3, :3] @ poses[-1][:3, :3].T)
+    assert turn[True] < 2.0 and turn[False] > 10.0, turn  # the truth turned 15 deg
 
 
 def test_a_failed_polish_is_not_tried_again(refiner, mesh, sequence, monkeypatch):

@@ -7,6 +7,9 @@
 Per object and frame k (TRACKING.md, items 1 and 3):
     predicted_k = exp(damping * xi) T_{k-1}          the motion prior (constant velocity, damped)
     xi          = log(T_{k-1} T_{k-2}^-1)            the last step, a twist in the camera frame
+    predicted_k = M_k T_{k-1}                        instead where frame k-1 was TRACKING with directions
+                                                     its depth could not observe (`flow`): the motion
+                                                     M_k that the image flow measured (flow.py)
     refined_k   = refine(frame_k, predicted_k)       the tracker's own cheap RefinerConfig
     T_k         = refined_k     if its score >= min_score   (TRACKING)
                 = predicted_k   otherwise                   (PREDICTED, then LOST after lost_after frames)
@@ -24,9 +27,11 @@ from dataclasses import dataclass, field, replace
 from enum import Enum
 from typing import Hashable, Mapping
 
+import cv2
 import numpy as np
 
 from .errors import InputError
+from .flow import object_motion
 from .geometry.se3 import se3_exp, se3_inverse, se3_log
 from .refine.config import MAX_ITERATIONS, RefinerConfig, setting_range, validate_settings
 from .refine.refiner import PoseRefiner, RefineResult
@@ -58,7 +63,10 @@ class TrackerConfig:
     refiner's time budget per update (None: none); damping: the share of the last step the prior
     predicts (0: start from the last pose, 1: constant velocity); min_score: the refiner's score a
     frame needs to count as tracking; lost_after: frames in a row below min_score before the
-    status is LOST. The evidence for the defaults: benchmarks/DECISIONS.md, "Tracker"."""
+    status is LOST; flow: where a frame's depth left directions unobserved (TrackResult.weak_dofs),
+    the next start is the motion the image flow measured (flow.py: the texture shows a mug's turn
+    that its depth cannot), else the prior's. The evidence for the defaults:
+    benchmarks/DECISIONS.md, "Tracker"."""
 
     network_below: float = field(default=0.85, metadata=setting_range(0.0, 1.0, " (score; 0: every frame)"))
     iterations: int = field(default=2, metadata=setting_range(0, MAX_ITERATIONS, integer=True))
@@ -68,10 +76,11 @@ class TrackerConfig:
     damping: float = field(default=0.9, metadata=setting_range(0.0, 1.0))
     min_score: float = field(default=0.5, metadata=setting_range(0.0, 1.0, " (score)"))
     lost_after: int = field(default=3, metadata=setting_range(1, 1000, " (frames)", integer=True))
+    flow: bool = True
 
     def __post_init__(self):
         validate_settings(self)
-        for name in ("polish", "rescue"):
+        for name in ("polish", "rescue", "flow"):
             if not isinstance(getattr(self, name), bool):
                 raise InputError(f"TrackerConfig.{name} must be True or False, got {getattr(self, name)!r}.")
 
@@ -115,6 +124,7 @@ class _Track:
     velocity: np.ndarray = field(default_factory=lambda: np.zeros(6))
     tracking: bool = False  # whether the last frame was TRACKING (a measured pose, not a prediction)
     low: int = 0  # frames in a row below min_score
+    weak: int = 0  # the last frame's weak directions (TrackResult.weak_dofs)
     frame: int = 0
 
     def predict(self, damping: float) -> np.ndarray:
@@ -143,7 +153,7 @@ class _Track:
                        "a slide along a flat face seen head-on): along them the pose is the network's or the motion "
                        "prior's" if weak else "")
         out = TrackResult(pose.copy(), status, float(res.score), ms, message, self.frame, predicted, res, weak)
-        self.pose, self.tracking, self.frame = pose, ok, self.frame + 1
+        self.pose, self.tracking, self.weak, self.frame = pose, ok, weak, self.frame + 1
         return out
 
 
@@ -167,6 +177,7 @@ class MultiObjectTracker:
         self._source = refiner
         self._refiner = PoseRefiner(refiner.folder, refiner.graphs, refiner.manifest, config.refiner_config(refiner.config))
         self._size: tuple[int, int] | None = None
+        self._prev: tuple | None = None  # the last frame's (gray, depth) for the flow
         self._tracks: dict[Hashable, _Track] = {}
         for key, item in (objects or {}).items():
             if not (isinstance(item, tuple) and len(item) == 2):
@@ -208,10 +219,21 @@ class MultiObjectTracker:
         if not self._tracks:
             return {}
         keys = list(self._tracks)
-        predicted = [self._tracks[k].predict(self.config.damping) for k in keys]
+        gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY) if self.config.flow else None
+        predicted = [self._predict(self._tracks[k], gray) for k in keys]
+        self._prev = (gray, depth)
         results = self._refiner.refine_many(rgb, depth, self.K, [self._tracks[k].mesh for k in keys], predicted)
         ms = (time.perf_counter() - t0) * 1e3
         return {k: self._tracks[k].observe(P, r, self.config, ms) for k, P, r in zip(keys, predicted, results)}
+
+    def _predict(self, track: _Track, gray) -> np.ndarray:
+        """The refinement's start: where the last frame was TRACKING with directions its depth
+        could not observe, the motion the flow measured from it (flow.py), else the motion prior's."""
+        if gray is not None and track.tracking and track.weak and self._prev is not None:
+            M = object_motion(track.mesh, self.K, track.pose, *self._prev, gray)
+            if M is not None:
+                return M @ track.pose
+        return track.predict(self.config.damping)
 
     def _track(self, key: Hashable) -> _Track:
         if key not in self._tracks:
