@@ -71,3 +71,16 @@ def test_pnp_motion_fits_through_outliers_and_refuses_too_few():
     assert pnp_motion(p[:MIN_PAIRS - 1], uv[:MIN_PAIRS - 1], K) is None
     wrong = uv + rng.uniform(-40, 40, uv.shape)  # no motion explains most of it
     assert pnp_motion(p, wrong, K) is None
+
+
+def test_an_object_partly_outside_the_image(textured_cylinder):
+    """The window, the mask and the depth lookups clipped at the image's border."""
+    uv = np.array([8.0, 240.0])  # the cylinder's centre 8 px from the left edge: about half of it outside
+    T = make_pose(T0[:3, :3], np.linalg.inv(K) @ [*uv, 1.0] * 0.5)
+    axis = T[:3, :3] @ [0, 0, 1.0]
+    R = so3_exp(axis * np.radians(2.0))
+    M_true = make_pose(R, T[:3, 3] - R @ T[:3, 3])
+    g0, d0 = _frame(textured_cylinder, T, 0)
+    g1, _ = _frame(textured_cylinder, M_true @ T, 1)
+    M = object_motion(textured_cylinder, K, T, g0, d0, g1)
+    assert M is not None and abs(np.degrees(so3_log(M[:3, :3] @ M_true[:3, :3].T) @ axis)) < 0.5

@@ -27,7 +27,7 @@ OUT/poses.jsonl, one JSON object per frame: {"im_id", "status" (tracking | predi
 directions a tracking pose did not observe; "" when none), "weak_dofs" (those directions, e.g. 1
 for a mug's turn with its handle out of view), "cam_R_m2c" (9 numbers, row-major), "cam_t_m2c"
 (3 numbers, mm) as in BOP's scene_gt.json, "T_cam_obj" (4x4, metres)}. Only "tracking" is a confident pose: "predicted" and
-"lost" carry the motion prior's pose (lost: the depth has not supported it for several frames)."""
+"lost" carry the predicted pose (lost: the depth has not supported it for several frames)."""
 
 
 def add_track_parser(sub, formatter, epilog: str) -> None:

@@ -11,8 +11,9 @@ mesh's own colours. Per object, from frame k-1 (pose T known) to frame k:
              FB_MAX_PX
     motion   the corners back-projected with frame k-1's depth, and M (4, 4), x_k = M x_{k-1}
              (camera frame), the motion whose reprojection into frame k fits their flow
-             (cv2.solvePnPRansac from no motion, inliers within REPROJ_PX, refined on them)
-    None     fewer than MIN_PAIRS corners, or inliers under half of them
+             (cv2.solvePnPRansac, inliers within REPROJ_PX, refined on them)
+    None     no visible pixels, no texture (no corner reaches MIN_CORNER), fewer than MIN_PAIRS
+             corners with flow and depth, or fewer than max(MIN_PAIRS, half of them) inliers
 
 The 2-D fit, not a 3-D one between the two depth maps: the depth's noise (millimetres over a
 few centimetres) turned a 3-D fit's rotation by about as much as the object turns in a frame.
@@ -35,9 +36,10 @@ ERODE_PX = 3  # corners this far inside the visible pixels (not on the silhouett
 MARGIN_PX = 64  # the flow's window: the silhouette's box grown by this and by a quarter of its size
 FB_MAX_PX = 1.0
 REPROJ_PX = 2.0
-RANSAC_ITERS = 48
+RANSAC_ITERS = 200
+PNP_SEED = 0
 MIN_PAIRS = 12
-MIN_CORNER = 1e-3  # a corner's smallest structure-tensor eigenvalue (cv2.cornerMinEigenVal): texture, not noise
+MIN_CORNER = 3e-4  # a corner's smallest structure-tensor eigenvalue (cv2.cornerMinEigenVal): texture, not sensor noise
 _LK = dict(winSize=(15, 15), maxLevel=2, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03))
 
 
@@ -65,7 +67,9 @@ def object_motion(mesh: PreparedMesh, K: np.ndarray, T_prev: np.ndarray, prev_gr
     v0, v1 = max(s * rows[0] - gv, 0), min(s * rows[-1] + gv + 1, h)
     win0, win1 = prev_gray[v0:v1, u0:u1], gray[v0:v1, u0:u1]
     mask = np.repeat(np.repeat(small[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1], s, 0), s, 1)[:v1 - v0, :u1 - u0]
-    mask = cv2.erode(mask.astype(np.uint8), np.ones((2 * ERODE_PX + 1,) * 2, np.uint8))
+    # (a block of the mask starts at its sample: eroding s - 1 more keeps ERODE_PX on every side)
+    k = 2 * (ERODE_PX + s - 1) + 1
+    mask = cv2.erode(mask.astype(np.uint8), np.ones((k, k), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0)
     du, dv = s * cols[0] - u0, s * rows[0] - v0  # the silhouette's box inside the window
     box = win0[dv:dv + mask.shape[0], du:du + mask.shape[1]]
     mask = mask[:box.shape[0], :box.shape[1]]
@@ -89,13 +93,19 @@ def object_motion(mesh: PreparedMesh, K: np.ndarray, T_prev: np.ndarray, prev_gr
 
 def pnp_motion(p: np.ndarray, uv: np.ndarray, K: np.ndarray) -> np.ndarray | None:
     """p: (N, 3) camera points of frame k-1; uv: (N, 2) pixels where frame k sees them -> M (4, 4)
-    with x_k = M x_{k-1} minimising the reprojection error (RANSAC from no motion, then
-    Levenberg-Marquardt on the inliers), or None when fewer than max(MIN_PAIRS, N / 2) agree."""
-    ok, rvec, tvec, inl = cv2.solvePnPRansac(p, uv, K, None, np.zeros((3, 1)), np.zeros((3, 1)), True,
-                                             RANSAC_ITERS, REPROJ_PX, 0.99, None, cv2.SOLVEPNP_ITERATIVE)
-    if not ok or inl is None or len(inl) < max(MIN_PAIRS, len(p) // 2):
+    with x_k = M x_{k-1} minimising the reprojection error (RANSAC, then Levenberg-Marquardt on
+    the inliers), or None when fewer than max(MIN_PAIRS, N / 2) agree or the fit fails."""
+    usac = cv2.UsacParams()  # its own random state: the same fit for the same flow, whatever else uses OpenCV
+    usac.threshold, usac.confidence, usac.maxIterations, usac.randomGeneratorState = REPROJ_PX, 0.999, RANSAC_ITERS, PNP_SEED
+    try:
+        ok, _, rvec, tvec, inl = cv2.solvePnPRansac(p, uv, K, None, params=usac)
+        if not ok or inl is None or len(inl) < max(MIN_PAIRS, len(p) // 2):
+            return None
+        rvec, tvec = cv2.solvePnPRefineLM(p[inl[:, 0]], uv[inl[:, 0]], K, None, rvec, tvec)
+    except cv2.error:  # a degenerate set (collinear points)
         return None
-    rvec, tvec = cv2.solvePnPRefineLM(p[inl[:, 0]], uv[inl[:, 0]], K, None, rvec, tvec)
+    if not (np.all(np.isfinite(rvec)) and np.all(np.isfinite(tvec))):
+        return None
     M = np.eye(4)
     M[:3, :3], M[:3, 3] = cv2.Rodrigues(rvec)[0], tvec[:, 0]
     return M

@@ -9,7 +9,7 @@ Per object and frame k (TRACKING.md, items 1 and 3):
     xi          = log(T_{k-1} T_{k-2}^-1)            the last step, a twist in the camera frame
     predicted_k = M_k T_{k-1}                        instead where frame k-1 was TRACKING with directions
                                                      its depth could not observe (`flow`): the motion
-                                                     M_k that the image flow measured (flow.py)
+                                                     M_k the image flow measured, where it determines one
     refined_k   = refine(frame_k, predicted_k)       the tracker's own cheap RefinerConfig
     T_k         = refined_k     if its score >= min_score   (TRACKING)
                 = predicted_k   otherwise                   (PREDICTED, then LOST after lost_after frames)
@@ -45,7 +45,7 @@ class TrackStatus(str, Enum):
     """What a TrackResult's pose is. Only TRACKING is a confident pose."""
 
     TRACKING = "tracking"  # refined this frame, and the depth supports it (score >= min_score)
-    PREDICTED = "predicted"  # the depth did not support the refinement: the motion prior's pose, not confident
+    PREDICTED = "predicted"  # the depth did not support the refinement: the predicted pose, not confident
     LOST = "lost"  # lost_after such frames in a row: the prior's pose, until a refinement scores again (or reset)
 
 
@@ -93,16 +93,17 @@ class TrackerConfig:
 
 @dataclass(frozen=True)
 class TrackResult:
-    """pose: (4, 4) float64 T_cam_obj, metres (the refined pose when TRACKING, else the motion
-    prior's); status: TrackStatus; score: the refiner's depth / edge score in [0, 1] this frame
+    """pose: (4, 4) float64 T_cam_obj, metres (the refined pose when TRACKING, else the
+    predicted one); status: TrackStatus; score: the refiner's depth / edge score in [0, 1] this frame
     (when not TRACKING, the best it found from the prediction, below min_score); ms: wall time
     of the update (for a MultiObjectTracker, of all its objects together); message: why the
     status is not TRACKING, or which directions a TRACKING pose did not observe ("" when none);
-    frame: frames since the last reset (0 = the first); predicted: (4, 4) the motion prior's
+    frame: frames since the last reset (0 = the first); predicted: (4, 4) the predicted
     pose, the refinement's start; refine: the frame's RefineResult (its timings_ms show whether
     the network ran); weak_dofs: when TRACKING, the directions the depth could not observe this
-    frame (RefineResult.weak_dofs, else 0): along them the pose is the network's or the prior's
-    and can drift, as a mug's turn about its axis while its handle is out of view."""
+    frame (RefineResult.weak_dofs, else 0): along them the pose is the prediction's (the image
+    flow's where the texture shows the motion) or the network's and can drift, as a mug's turn
+    about its axis while its handle is out of view."""
 
     pose: np.ndarray
     status: TrackStatus
@@ -147,11 +148,11 @@ class _Track:
         weak = (res.weak_dofs or 0) if ok else 0
         if not ok:
             message = (f"score {res.score:.2f} below min_score {cfg.min_score:.2f} for {self.low} frame(s) in a row; the "
-                       f"motion prior's pose returned" + (f" (refiner: {res.message})" if res.message else ""))
+                       f"predicted pose returned" + (f" (refiner: {res.message})" if res.message else ""))
         else:
             message = (f"{weak} direction(s) the depth cannot observe (a turn about the axis of a round visible surface, "
-                       "a slide along a flat face seen head-on): along them the pose is the network's or the motion "
-                       "prior's" if weak else "")
+                       "a slide along a flat face seen head-on): along them the pose is the prediction's or the "
+                       "network's" if weak else "")
         out = TrackResult(pose.copy(), status, float(res.score), ms, message, self.frame, predicted, res, weak)
         self.pose, self.tracking, self.weak, self.frame = pose, ok, weak, self.frame + 1
         return out
@@ -221,17 +222,19 @@ class MultiObjectTracker:
         keys = list(self._tracks)
         gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY) if self.config.flow else None
         predicted = [self._predict(self._tracks[k], gray) for k in keys]
-        self._prev = (gray, depth)
         results = self._refiner.refine_many(rgb, depth, self.K, [self._tracks[k].mesh for k in keys], predicted)
         ms = (time.perf_counter() - t0) * 1e3
-        return {k: self._tracks[k].observe(P, r, self.config, ms) for k, P, r in zip(keys, predicted, results)}
+        out = {k: self._tracks[k].observe(P, r, self.config, ms) for k, P, r in zip(keys, predicted, results)}
+        self._prev = None if gray is None else (gray, depth)  # the frame the tracks' poses now belong to
+        return out
 
     def _predict(self, track: _Track, gray) -> np.ndarray:
         """The refinement's start: where the last frame was TRACKING with directions its depth
-        could not observe, the motion the flow measured from it (flow.py), else the motion prior's."""
+        could not observe, the motion the flow measured from it (flow.py) where it determines one,
+        else the motion prior's."""
         if gray is not None and track.tracking and track.weak and self._prev is not None:
             M = object_motion(track.mesh, self.K, track.pose, *self._prev, gray)
-            if M is not None:
+            if M is not None and (M @ track.pose)[2, 3] > MIN_DEPTH_M:
                 return M @ track.pose
         return track.predict(self.config.damping)
 
