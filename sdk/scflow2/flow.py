@@ -11,7 +11,7 @@ mesh's own colours. Per object, from frame k-1 (pose T known) to frame k:
              FB_MAX_PX
     motion   the corners back-projected with frame k-1's depth, and M (4, 4), x_k = M x_{k-1}
              (camera frame), the motion whose reprojection into frame k fits their flow
-             (cv2.solvePnPRansac, inliers within REPROJ_PX, refined on them)
+             (RANSAC, inliers within REPROJ_PX, refined on them)
     None     no visible pixels, no texture (no corner reaches MIN_CORNER), fewer than MIN_PAIRS
              corners with flow and depth, or fewer than max(MIN_PAIRS, half of them) inliers
 
@@ -37,7 +37,6 @@ MARGIN_PX = 64  # the flow's window: the silhouette's box grown by this and by a
 FB_MAX_PX = 1.0
 REPROJ_PX = 2.0
 RANSAC_ITERS = 200
-PNP_SEED = 0
 MIN_PAIRS = 12
 MIN_CORNER = 3e-4  # a corner's smallest structure-tensor eigenvalue (cv2.cornerMinEigenVal): texture, not sensor noise
 _LK = dict(winSize=(15, 15), maxLevel=2, criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03))
@@ -93,10 +92,12 @@ def object_motion(mesh: PreparedMesh, K: np.ndarray, T_prev: np.ndarray, prev_gr
 
 def pnp_motion(p: np.ndarray, uv: np.ndarray, K: np.ndarray) -> np.ndarray | None:
     """p: (N, 3) camera points of frame k-1; uv: (N, 2) pixels where frame k sees them -> M (4, 4)
-    with x_k = M x_{k-1} minimising the reprojection error (RANSAC, then Levenberg-Marquardt on
-    the inliers), or None when fewer than max(MIN_PAIRS, N / 2) agree or the fit fails."""
-    usac = cv2.UsacParams()  # its own random state: the same fit for the same flow, whatever else uses OpenCV
-    usac.threshold, usac.confidence, usac.maxIterations, usac.randomGeneratorState = REPROJ_PX, 0.999, RANSAC_ITERS, PNP_SEED
+    with x_k = M x_{k-1} minimising the reprojection error (RANSAC with its own random state,
+    then Levenberg-Marquardt on the inliers), or None when fewer than max(MIN_PAIRS, N / 2)
+    agree or the fit fails."""
+    usac = cv2.UsacParams()  # the same fit for the same flow, whatever else draws on OpenCV's random state
+    usac.threshold, usac.confidence, usac.maxIterations = REPROJ_PX, 0.999, RANSAC_ITERS
+    usac.loMethod, usac.final_polisher = cv2.LOCAL_OPTIM_NULL, cv2.NONE_POLISHER  # (the LM below refines)
     try:
         ok, _, rvec, tvec, inl = cv2.solvePnPRansac(p, uv, K, None, params=usac)
         if not ok or inl is None or len(inl) < max(MIN_PAIRS, len(p) // 2):
