@@ -16,7 +16,7 @@ import numpy as np
 from scflow2 import PoseRefiner, PoseTracker, TrackerConfig, default_model_dir
 from scflow2.geometry.camera import project
 from scflow2.geometry.se3 import rotation_angle_deg
-from scflow2.overlay import AFTER_BGR, GT_BGR, contour_mask, draw_overlay
+from scflow2.overlay import AFTER_BGR, GT_BGR, contour_mask, crop_square, draw_overlay
 from scflow2_training.bench.track import initial_pose, render_frames
 from scflow2_training.data.sequence import make_sequence, profile_sources
 
@@ -56,9 +56,8 @@ def main(out: str = "benchmarks/tracking/hidden_flow_overlay.png", seed: int = 0
         layers = [(mesh, G, GT_BGR, "ground truth"), (mesh, poses[True][k], AFTER_BGR, f"with flow ({turn[True]:.0f} deg off)"),
                   (mesh, poses[False][k], NO_FLOW_BGR, f"without ({turn[False]:.0f} deg off)")]
         img = draw_overlay(fr.rgb, seq.K, layers[:1], title=f"frame {k}", crop_side=SIDE)
-        ys, xs = np.nonzero(contour_mask(mesh, seq.K, G, fr.rgb.shape[:2]))  # draw_overlay's crop, to place the arrows
-        r = 0.6 * max(np.ptp(xs), np.ptp(ys)) + 10
-        box = (int(xs.mean() - r), int(ys.mean() - r), SIDE / int(2 * r))
+        x0, y0, side = crop_square(contour_mask(mesh, seq.K, G, fr.rgb.shape[:2]))  # draw_overlay's crop, for the arrows
+        box = (x0, y0, SIDE / side)
         for (_, T, colour, _label), width in zip(layers, (7, 3, 3)):  # the truth's wide, beneath the others
             handle_arrow(img, seq.K, T, centre, handle, colour, box, width)
         y = 44

@@ -41,11 +41,11 @@ def moving_pose(k: int, T0: np.ndarray) -> np.ndarray:
     return make_pose(so3_exp(AXIS * np.radians(STEP_DEG) * k) @ T0[:3, :3], T0[:3, 3] + DIRECTION * STEP_M * k)
 
 
-def render_frame(objects, table, seed: int = 0):
+def render_frame(objects, table, seed: int = 0, K=K_QVGA, size=SIZE):
     """objects: [(mesh, T_cam_obj)] over the table -> (rgb uint8, depth float32 metres) with
     sensor-like noise (1 mm + 0.2 %)."""
     rng = np.random.default_rng(seed)
-    r = render_scene(list(objects) + [table], K_QVGA, SIZE, light=Light(direction=(0.3, -0.5, -0.8), ambient=0.35,
+    r = render_scene(list(objects) + [table], K, size, light=Light(direction=(0.3, -0.5, -0.8), ambient=0.35,
                                                                         diffuse=0.65, specular=0.15))
     rgb = np.clip(r.rgb * 255 + rng.normal(0, 3, r.rgb.shape), 0, 255).astype(np.uint8)
     depth = r.depth * (1 + rng.normal(0, 0.002, r.depth.shape)) + rng.normal(0, 0.001, r.depth.shape)
@@ -289,13 +289,7 @@ def test_the_flow_follows_a_turn_the_depth_cannot_see(refiner, table, textured_c
     K, size = DEMO_K, (480, 640)
     axis_cam = make_pose(so3_exp([1.2, 0.0, 0.0]), [0.0, 0.0, 0.6])
     poses = [axis_cam @ make_pose(so3_exp([0, 0, np.radians(3.0 * k)]), [0, 0, 0]) for k in range(6)]
-    light = Light(direction=(0.3, -0.5, -0.8), ambient=0.5, diffuse=0.5)
-    frames = []
-    for k, T in enumerate(poses):
-        r = render_scene([(textured_cylinder, T), table], K, size, light=light)
-        rng = np.random.default_rng(k)
-        rgb = np.clip(r.rgb * 255 + rng.normal(0, 2, r.rgb.shape), 0, 255).astype(np.uint8)
-        frames.append((rgb, np.where(r.mask, r.depth + rng.normal(0, 0.001, r.depth.shape), 0).astype(np.float32)))
+    frames = [render_frame([(textured_cylinder, T)], table, k, K, size) for k, T in enumerate(poses)]
     turn = {}
     for flow in (True, False):
         tracker = PoseTracker(refiner, textured_cylinder, K, poses[0], TrackerConfig(flow=flow))

@@ -27,11 +27,11 @@ import cv2
 import numpy as np
 
 from .geometry.camera import backproject
+from .refine.score import default_tol_m
 from .render import PreparedMesh, render_strided
 
 MAX_CORNERS = 120
 MASK_STRIDE = 4  # the visibility render's stride (pixels)
-AGREE_FRAC = 0.05  # visible: observed depth within this x diameter (at least 10 mm) of the render
 ERODE_PX = 3  # corners this far inside the visible pixels (not on the silhouette, where the background shows)
 MARGIN_PX = 64  # the flow's window: the silhouette's box grown by this and by a quarter of its size
 FB_MAX_PX = 1.0
@@ -44,11 +44,11 @@ _LK = dict(winSize=(15, 15), maxLevel=2, criteria=(cv2.TERM_CRITERIA_EPS | cv2.T
 
 def visible_mask(mesh: PreparedMesh, K: np.ndarray, T_cam_obj: np.ndarray, depth: np.ndarray) -> np.ndarray:
     """(ceil(H / MASK_STRIDE), ceil(W / MASK_STRIDE)) bool: every MASK_STRIDE-th pixel of the
-    render at T_cam_obj where the observed depth agrees with it."""
+    render at T_cam_obj where the observed depth agrees with it (within the score's tolerance)."""
     h, w = depth.shape
     ren = render_strided(mesh, K, T_cam_obj, (h, w), MASK_STRIDE)
     obs = depth[::MASK_STRIDE, ::MASK_STRIDE]
-    return ren.mask & (obs > 0) & (np.abs(obs - ren.depth) < max(0.01, AGREE_FRAC * mesh.diameter))
+    return ren.mask & (obs > 0) & (np.abs(obs - ren.depth) < default_tol_m(mesh))
 
 
 def object_motion(mesh: PreparedMesh, K: np.ndarray, T_prev: np.ndarray, prev_gray: np.ndarray, prev_depth: np.ndarray,
@@ -65,13 +65,12 @@ def object_motion(mesh: PreparedMesh, K: np.ndarray, T_prev: np.ndarray, prev_gr
     u0, u1 = max(s * cols[0] - gu, 0), min(s * cols[-1] + gu + 1, w)
     v0, v1 = max(s * rows[0] - gv, 0), min(s * rows[-1] + gv + 1, h)
     win0, win1 = prev_gray[v0:v1, u0:u1], gray[v0:v1, u0:u1]
-    mask = np.repeat(np.repeat(small[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1], s, 0), s, 1)[:v1 - v0, :u1 - u0]
+    du, dv = s * cols[0] - u0, s * rows[0] - v0  # the silhouette's box inside the window
+    mask = np.repeat(np.repeat(small[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1], s, 0), s, 1)[:v1 - v0 - dv, :u1 - u0 - du]
     # (a block of the mask starts at its sample: eroding s - 1 more keeps ERODE_PX on every side)
     k = 2 * (ERODE_PX + s - 1) + 1
     mask = cv2.erode(mask.astype(np.uint8), np.ones((k, k), np.uint8), borderType=cv2.BORDER_CONSTANT, borderValue=0)
-    du, dv = s * cols[0] - u0, s * rows[0] - v0  # the silhouette's box inside the window
     box = win0[dv:dv + mask.shape[0], du:du + mask.shape[1]]
-    mask = mask[:box.shape[0], :box.shape[1]]
     strength = cv2.cornerMinEigenVal(box, 3, 3)
     top = float(strength[mask > 0].max()) if mask.any() else 0.0
     if top < MIN_CORNER:

@@ -31,6 +31,14 @@ def contour_mask(mesh: PreparedMesh, K: np.ndarray, T_cam_obj: np.ndarray, size:
     return render(mesh, K, T_cam_obj, size).mask
 
 
+def crop_square(mask: np.ndarray) -> tuple[int, int, int]:
+    """(x0, y0, side) pixels: the square about a silhouette ((H, W) bool, not empty) that
+    draw_overlay's crop_side cuts (it may reach past the image border)."""
+    ys, xs = np.nonzero(mask)
+    r = 0.6 * max(np.ptp(xs), np.ptp(ys)) + 10
+    return int(xs.mean() - r), int(ys.mean() - r), int(2 * r)
+
+
 def draw_overlay(rgb: np.ndarray, K: np.ndarray, layers: Sequence[Layer | tuple], title: str | None = None,
                  crop_side: int | None = None) -> np.ndarray:
     """rgb: (H, W, 3) uint8 RGB; layers: Layers or (mesh, T_cam_obj, BGR colour, label[, tag])
@@ -44,11 +52,10 @@ def draw_overlay(rgb: np.ndarray, K: np.ndarray, layers: Sequence[Layer | tuple]
     masks = [contour_mask(layer.mesh, K, layer.T_cam_obj, rgb.shape[:2]).astype(np.uint8) for layer in layers]
     pad, box = 0, None
     if crop_side is not None and np.any(masks):
-        ys, xs = np.nonzero(np.any(masks, axis=0))
-        r = 0.6 * max(np.ptp(xs), np.ptp(ys)) + 10
-        pad = int(r) + 1  # pad so that a crop near the border stays square
+        x0, y0, side = crop_square(np.any(masks, axis=0))
+        pad = side // 2 + 1  # pad so that a crop near the border stays square
         img = cv2.copyMakeBorder(img, pad, pad, pad, pad, cv2.BORDER_CONSTANT)
-        box = (int(xs.mean() - r) + pad, int(ys.mean() - r) + pad, int(2 * r))  # x0, y0, side in the padded image
+        box = (x0 + pad, y0 + pad, side)  # in the padded image
     legend = {}
     for m, layer in zip(masks, layers):
         contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
