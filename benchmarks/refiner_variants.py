@@ -11,13 +11,16 @@ LEVELS "paper": initial poses drawn like the paper's training jitter (bench_nois
 then ADD < 0.1 d recall and median ADD are printed too.
 
 VARIANTS_JSON maps a name to RefinerConfig keyword arguments; "guard" and "selection" take the
-keyword arguments of GuardConfig / SelectionRule, e.g. '{"m05": {"selection": {"margin": 0.05}}}'.
+keyword arguments of GuardConfig / SelectionRule, e.g. '{"m05": {"selection": {"margin": 0.05}}}';
+"stages" sets constants of scflow2.refine.stages for that variant's calls alone (a probe of a
+value that is no setting), e.g. '{"noprune": {"stages": {"MULTISTART_PRUNE": [99, 99]}}}'.
 """
 
 import json
 import sys
 from pathlib import Path
 
+import scflow2.refine.stages as stages
 from scflow2 import GuardConfig, RefinerConfig, SelectionRule
 from scflow2_training.bench.frames import make_frames, zoo_sources
 from scflow2_training.bench.methods import Scflow2Method, initial_method
@@ -26,12 +29,38 @@ from scflow2_training.bench.sweep import run_paper_jitter, run_sweep
 NESTED = {"guard": GuardConfig, "selection": SelectionRule}
 
 
+class WithStages:
+    """A method whose calls run with some constants of scflow2.refine.stages set (lists as tuples)."""
+
+    def __init__(self, method, constants: dict):
+        self.method = method
+        self.constants = {k: tuple(v) if isinstance(v, list) else v for k, v in constants.items()}
+        unknown = [k for k in self.constants if not hasattr(stages, k)]
+        if unknown:
+            raise SystemExit(f"scflow2.refine.stages has no {unknown}")
+
+    def __call__(self, frame, T0):
+        old = {k: getattr(stages, k) for k in self.constants}
+        for k, v in self.constants.items():
+            setattr(stages, k, v)
+        try:
+            return self.method(frame, T0)
+        finally:
+            for k, v in old.items():
+                setattr(stages, k, v)
+
+    def __getattr__(self, name):
+        return getattr(self.method, name)
+
+
 def main(model: str, levels: str, n: str, variants: str, seed: str = "0") -> None:
     frames = make_frames(zoo_sources(registry_cache=Path("cache/meshes")), int(n), seed=int(seed), progress=False)
     methods = {"initial": initial_method}
     for name, kw in json.loads(variants).items():
+        constants = kw.pop("stages", {})
         kw = {k: NESTED[k](**v) if k in NESTED else v for k, v in kw.items()}
-        methods[name] = Scflow2Method(model, config=RefinerConfig(**kw))
+        method = Scflow2Method(model, config=RefinerConfig(**kw))
+        methods[name] = WithStages(method, constants) if constants else method
     if levels == "paper":
         res = run_paper_jitter(frames, methods, seed=int(seed), progress=False)
         for name, a in res["aggregates"].items():

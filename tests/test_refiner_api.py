@@ -639,3 +639,49 @@ def test_early_stop_ends_the_iterations_once_the_update_has_converged(frame, mon
     m = on.refine_many(frame.rgb, frame.depth, frame.K, [frame.mesh] * 2, [frame.T_gt, far])
     assert len(m[0].poses) == 2 and len(m[1].poses) == len(c.poses)
     np.testing.assert_allclose(m[1].pose, c.pose, atol=1e-4)  # (batched onnxruntime numerics)
+
+
+def test_a_pruned_row_leaves_the_batch_and_the_others_go_on_as_before(frame):
+    """network.Prune: after 2 iterations only the row it keeps goes on. The dropped row's
+    trajectory ends there, the kept row's is the one it has without pruning; keep sees the rows
+    as indices into the caller's crops and the batch's current poses."""
+    from scflow2.geometry import perturb_pose
+    from scflow2.refine.network import Prune
+    from scflow2.refine.stages import Network
+
+    ref = PoseRefiner.from_onnx(scflow2.default_model_dir(), config=RefinerConfig(early_stop=False))
+    net = Network(ref.graphs, ref.manifest, ref.config, 6, {})
+    starts = [_centred(ref, frame, perturb_pose(frame.T_gt, 20.0, 0.01, np.random.default_rng(s))) for s in (1, 2)]
+    ctxs = [_context(ref, frame, P) for P in starts]
+    seen = []
+
+    def keep(rows, P):
+        seen.append((list(rows), P.shape))
+        return np.array([r == 1 for r in rows])
+
+    a = net.run(ctxs, [c.crop for c in ctxs], passes=1)
+    b = net.run(ctxs, [c.crop for c in ctxs], passes=1, prune=Prune(2, keep))
+    assert seen == [([0, 1], (2, 4, 4))]
+    assert len(a[0].trajectory) == len(a[1].trajectory) == 7 and len(b[0].trajectory) == 3 and len(b[1].trajectory) == 7
+    np.testing.assert_allclose(b[0].trajectory[2], a[0].trajectory[2], atol=1e-9)
+    np.testing.assert_allclose(b[1].trajectory[-1], a[1].trajectory[-1], atol=1e-4)  # (batched onnxruntime numerics)
+
+
+def test_the_multistart_runs_only_its_best_starts_to_the_end(frame, monkeypatch):
+    """The multi-start (made to run) proposes only the network ends of its MULTISTART_PRUNE[1]
+    best starts (of ten), besides the best one's polish / registration; with the pruning moved
+    past the last iteration it proposes all ten."""
+    import scflow2.refine.stages as stages
+    from scflow2.geometry import perturb_pose
+
+    ref = PoseRefiner.from_onnx(scflow2.default_model_dir(), config=RefinerConfig(multistart_below=1.0))
+    ctx = _context(ref, frame, _centred(ref, frame, perturb_pose(frame.T_gt, 40.0, 0.02, np.random.default_rng(5))))
+    sel = Selection.start(ctx.score(Candidate(ctx.initial, Source.INITIAL)))
+    stage = stages.MultiStartStage(stages.Network(ref.graphs, ref.manifest, ref.config, 6, {}), ref.judge)
+    ends = lambda out: [c for c in out if c.source is Source.MULTISTART and c.via == ""]  # noqa: E731
+    pruned, kept = ends(stage.run([ctx], [sel])[0]), stages.MULTISTART_PRUNE[1]
+    monkeypatch.setattr(stages, "MULTISTART_PRUNE", (99, 99))
+    full = ends(stage.run([ctx], [sel])[0])
+    assert 0 < kept < 10 and len(pruned) == kept and len(full) == 10
+    for c in pruned:  # those that went on end where they end without the pruning
+        assert any(np.allclose(c.pose, f.pose, atol=1e-4) for f in full)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 
@@ -37,6 +38,15 @@ class NetworkRun:
         return self.confidences[-1] if self.confidences else None
 
 
+@dataclass(frozen=True)
+class Prune:
+    """After `after` iterations of a pass, only the rows keep(rows, P) marks go on: rows are the
+    batch's indices into the caller's crops, P (B, 4, 4) their poses; -> (B,) bool."""
+
+    after: int
+    keep: Callable[[list[int], np.ndarray], np.ndarray]
+
+
 def _stack(xs, dt=np.float32) -> np.ndarray:
     return np.ascontiguousarray(np.stack(xs).astype(dt))
 
@@ -48,9 +58,10 @@ def _moved(P: np.ndarray, Q: np.ndarray, radii: np.ndarray) -> np.ndarray:
 
 
 def iterate(graphs: Graphs, manifest, crops: list[Crop], n_iter: int, runs: list[NetworkRun], timings: dict,
-            diameters: np.ndarray | None = None) -> None:
+            diameters: np.ndarray | None = None, prune: Prune | None = None, rows: list[int] | None = None) -> None:
     """One pass for a batch of crops: appends each iteration's pose (and confidence) to runs. With
-    diameters ((B,) metres), an object leaves the batch once its update has converged."""
+    diameters ((B,) metres), an object leaves the batch once its update has converged; with prune,
+    the rows it does not keep leave after its iteration (rows: the crops' indices it is given)."""
     t0 = time.perf_counter()
     inputs = [(c.inputs, c.grid_real_depth) for c in crops]  # made on first read: crop preparation, not the encoder
     t1 = time.perf_counter()
@@ -68,7 +79,8 @@ def iterate(graphs: Graphs, manifest, crops: list[Crop], n_iter: int, runs: list
     h, ae = enc.h0, np.zeros((B, manifest.ae_dim, g, g), np.float32)
     lookup = np.zeros((B, 2, g, g), np.float32)
     uv0 = [reference_projection(c.grid_xyz, c.K_grid, c.P0) for c in crops]  # constant over iterations
-    for _ in range(n_iter):
+    rows = list(range(B)) if rows is None else list(rows)
+    for k in range(n_iter):
         t1 = time.perf_counter()
         # F_{k-1}: pose-induced flow of the P0-visible surface; T_{k-1} = P_{k-1} P0^-1
         induced = _stack([pose_induced_flow(c.grid_xyz, c.grid_mask, c.K_grid, c.P0, P[b], uv0[b]).transpose(2, 0, 1)
@@ -93,24 +105,26 @@ def iterate(graphs: Graphs, manifest, crops: list[Crop], n_iter: int, runs: list
                 run.confidences.append(float(it.confidence[b]))
         timings["iterations"] = timings.get("iterations", 0.0) + t3 - t2
         timings["numpy"] = timings.get("numpy", 0.0) + (t2 - t1) + time.perf_counter() - t3
-        if diameters is None:
-            continue
-        going = _moved(P_prev, P, diameters / 2) >= CONVERGED_MOVE * diameters
+        going = np.ones(len(runs), bool) if diameters is None else _moved(P_prev, P, diameters / 2) >= CONVERGED_MOVE * diameters
+        if prune is not None and k + 1 == prune.after:
+            going &= np.asarray(prune.keep(rows, P), bool)
         if not going.any():
             break
-        if not going.all():  # the converged objects leave the batch
+        if not going.all():  # the converged (or pruned) objects leave the batch
             keep = np.flatnonzero(going)
-            fixed = {k: v[keep] for k, v in fixed.items()}
-            h, ae, lookup, P, P0, diameters = h[keep], ae[keep], lookup[keep], P[keep], P0[keep], diameters[keep]
-            crops, runs, uv0 = [crops[i] for i in keep], [runs[i] for i in keep], [uv0[i] for i in keep]
+            fixed = {name: v[keep] for name, v in fixed.items()}
+            h, ae, lookup, P, P0 = h[keep], ae[keep], lookup[keep], P[keep], P0[keep]
+            diameters = None if diameters is None else diameters[keep]
+            crops, runs, uv0, rows = ([x[i] for i in keep] for x in (crops, runs, uv0, rows))
 
 
 def run_passes(graphs: Graphs, manifest, crops: list[Crop | None], n_iter: int, passes: int, recrop,
-               timings: dict, diameters: list[float] | None = None) -> list[NetworkRun]:
+               timings: dict, diameters: list[float] | None = None, prune: Prune | None = None) -> list[NetworkRun]:
     """The network's passes for each crop (pass k > 1 re-crops and re-renders at the previous
     pass's pose, through recrop(index, pose) -> Crop | None). Crops that cannot run (None, or
     a status other than OK / NO_DEPTH) keep a trajectory of their P0 alone. diameters: per crop,
-    metres, to end a pass early once it has converged (None: always n_iter iterations)."""
+    metres, to end a pass early once it has converged (None: always n_iter iterations); prune:
+    applied in the first pass."""
     runs = [NetworkRun([c.P0] if c is not None else []) for c in crops]
     todo = [(i, c) for i, c in enumerate(crops) if c is not None and c.runs_network]
     for k in range(passes if n_iter else 0):
@@ -122,5 +136,6 @@ def run_passes(graphs: Graphs, manifest, crops: list[Crop | None], n_iter: int, 
             timings["recrop"] = timings.get("recrop", 0.0) + time.perf_counter() - t0
         if todo:
             d = None if diameters is None else np.array([diameters[i] for i, _ in todo])
-            iterate(graphs, manifest, [c for _, c in todo], n_iter, [runs[i] for i, _ in todo], timings, d)
+            iterate(graphs, manifest, [c for _, c in todo], n_iter, [runs[i] for i, _ in todo], timings, d,
+                    prune if k == 0 else None, [i for i, _ in todo])
     return runs

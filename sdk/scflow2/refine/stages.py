@@ -28,7 +28,7 @@ from .config import RefinerConfig
 from .context import SCORE_STRIDE, Context, Crop, croppable, make_context, make_crop
 from .graphs import Graphs
 from .hypotheses import rotated_starts, shifted_starts, turned_poses
-from .network import NetworkRun, run_passes
+from .network import NetworkRun, Prune, run_passes
 from .polish import PolishConfig, PolishStatus, box_motion, polish_pose
 from .recentre import MASK_STRIDE, recentre_on_mask
 from .register import register_pose
@@ -40,6 +40,7 @@ INITIAL_POLISH = PolishConfig(steps=4, max_renders=1, render_stride=4)  # the in
 INITIAL_POLISH_MIN_MOVE = 0.05  # polish the input too when the best moved its box further (diameters)
 MULTISTART_ANGLE_DEG = 30.0  # rotated starts: -/+ this about each camera axis
 MULTISTART_SHIFT = 0.5  # shifted starts: -/+ this x the diameter along the camera's x and y
+MULTISTART_PRUNE = (4, 4)  # after 4 iterations only each object's 4 best-scoring starts go on (DECISIONS.md)
 TURN_DEG = 30.0  # the turn check's angle about the principal axis
 RELOCATE_STARTS = 3  # placements on the depth edges the stages run again from
 
@@ -68,10 +69,11 @@ class Network:
         except InputError:
             return None
 
-    def run(self, ctxs: Sequence[Context], crops: list[Crop | None], passes: int) -> list[NetworkRun]:
+    def run(self, ctxs: Sequence[Context], crops: list[Crop | None], passes: int,
+            prune: Prune | None = None) -> list[NetworkRun]:
         d = [c.mesh.diameter for c in ctxs] if self.cfg.early_stop else None
         return run_passes(self.graphs, self.manifest, crops, self.n_iter, passes,
-                          lambda i, T: self.crop(ctxs[i], T), self.timings, d)
+                          lambda i, T: self.crop(ctxs[i], T), self.timings, d, prune)
 
 
 def _candidate(run: NetworkRun, source: Source, floor: float = 0.0) -> Candidate:
@@ -195,8 +197,9 @@ def _register(ctx: Context, c: Candidate, floor: float, source: Source = Source.
 
 class MultiStartStage:
     """The network again from the incumbent rotated -/+ 30 deg about each camera axis and shifted
-    -/+ 0.5 diameters across the view (all starts of all objects batched); the best end that
-    passes the guard is polished (and registered if it still scores low). Runs when the best
+    -/+ 0.5 diameters across the view (all starts of all objects batched; after a few iterations
+    only each object's best-scoring starts go on, MULTISTART_PRUNE); the best end that passes the
+    guard is polished (and registered if it still scores low). Runs when the best
     scores below multistart_below, which a multi-start pose must then reach, and the network's
     confidence is below multistart_max_confidence (the model's calibrated value by default)."""
 
@@ -215,10 +218,12 @@ class MultiStartStage:
                   for H in rotated_starts(sel.best.pose, MULTISTART_ANGLE_DEG, "xyz")
                   + shifted_starts(sel.best.pose, MULTISTART_SHIFT * ctx.mesh.diameter, "xy")]
         start_ctxs = [ctxs[k] for k, _ in starts]
-        runs = self.net.run(start_ctxs, [self.net.crop(ctxs[k], H) for k, H in starts], passes=1)
+        dropped: set[int] = set()  # the starts the pruning stopped: not proposed
+        runs = self.net.run(start_ctxs, [self.net.crop(ctxs[k], H) for k, H in starts], passes=1,
+                            prune=Prune(MULTISTART_PRUNE[0], self._best_starts([k for k, _ in starts], start_ctxs, dropped)))
         out: list[list[Candidate]] = [[] for _ in ctxs]
-        for (k, _), r in zip(starts, runs):
-            if r.ran:
+        for i, ((k, _), r) in enumerate(zip(starts, runs)):
+            if r.ran and i not in dropped:
                 out[k].append(self.judge(ctxs[k], _candidate(r, Source.MULTISTART, self.cfg.multistart_below)))
         for k, ctx in enumerate(ctxs):
             ok = [c for c in out[k] if not c.rejected]
@@ -230,6 +235,21 @@ class MultiStartStage:
                 if self.cfg.register_below and best.score < self.cfg.register_below:
                     out[k] += _register(ctx, best, self.cfg.multistart_below, Source.MULTISTART)
         return out
+
+    def _best_starts(self, owner: list[int], start_ctxs: list[Context], dropped: set[int]):
+        """The pruning's keep(rows, P): each object's MULTISTART_PRUNE[1] best-scoring starts (those
+        the guard passes first) go on; owner: each start's object; the others are added to dropped."""
+        def keep(rows: list[int], P: np.ndarray) -> np.ndarray:
+            judged = [self.judge(start_ctxs[i], Candidate(P[b], Source.MULTISTART, floor=self.cfg.multistart_below))
+                      for b, i in enumerate(rows)]
+            going = np.zeros(len(rows), bool)
+            for k in {owner[i] for i in rows}:
+                mine = sorted((b for b, i in enumerate(rows) if owner[i] == k),
+                              key=lambda b: (not judged[b].rejected, judged[b].score), reverse=True)
+                going[mine[:MULTISTART_PRUNE[1]]] = True
+            dropped.update(i for b, i in enumerate(rows) if not going[b])
+            return going
+        return keep
 
 
 class TurnStage:
