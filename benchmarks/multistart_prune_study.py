@@ -1,9 +1,10 @@
 """Which multi-start starts must run to the end? Where the multi-start runs (the refiner's
-default stages, unpruned), every start's pose is scored after each iteration; then, for keeping
-the k best-scoring starts of each object after j iterations (stages.MULTISTART_PRUNE = (j, k)),
-how often the winner (the best-scoring end the guard passes) is still among them, and the cases
-where a winner that the refine would accept (above the incumbent and multistart_below) and within
-ADD(-S) < 0.1 d would be lost.
+default stages, unpruned), every start's pose is judged after each iteration; then, for keeping
+the k best-scoring starts of each object after j iterations (stages.MULTISTART_PRUNE_AFTER = j,
+MULTISTART_KEEP = k; here the starts that stopped before j compete for the k too, which is
+stricter), how often the winner (the best-scoring end the guard passes) is still among them,
+and the cases where a winner that the refine would accept (above the incumbent and
+multistart_below) and within ADD(-S) < 0.1 d would be lost.
 
     python benchmarks/multistart_prune_study.py [--seed 0] [--n 24] [--paper-n 32]
 """
@@ -44,8 +45,10 @@ def record(refiner: PoseRefiner, cases) -> list[dict]:
         finally:
             stages.Network.run = net_run
         sctxs, nets = seen.pop("runs")
-        starts = [None if not r.ran else [refiner.judge(c, Candidate(T, Source.MULTISTART, floor=refiner.config.multistart_below))
-                                          for T in r.trajectory] for c, r in zip(sctxs, nets)]
+        floor = refiner.config.multistart_below
+        starts = [None if not r.ran else [refiner.judge(c, Candidate(T, Source.MULTISTART, floor=floor,
+                                                                     confidence=r.confidences[j - 1] if j and r.confidences else None))
+                                          for j, T in enumerate(r.trajectory)] for c, r in zip(sctxs, nets)]
         runs.append({"incumbent": sels[0].best.score, "starts": starts, "ends": [r.trajectory[-1] for r in nets]})
         return out
 

@@ -13,7 +13,7 @@ then ADD < 0.1 d recall and median ADD are printed too.
 VARIANTS_JSON maps a name to RefinerConfig keyword arguments; "guard" and "selection" take the
 keyword arguments of GuardConfig / SelectionRule, e.g. '{"m05": {"selection": {"margin": 0.05}}}';
 "stages" sets constants of scflow2.refine.stages for that variant's calls alone (a probe of a
-value that is no setting), e.g. '{"noprune": {"stages": {"MULTISTART_PRUNE": [99, 99]}}}'.
+value that is no setting), e.g. '{"noprune": {"stages": {"MULTISTART_PRUNE_AFTER": 99}}}'.
 """
 
 import json

@@ -642,9 +642,10 @@ def test_early_stop_ends_the_iterations_once_the_update_has_converged(frame, mon
 
 
 def test_a_pruned_row_leaves_the_batch_and_the_others_go_on_as_before(frame):
-    """network.Prune: after 2 iterations only the row it keeps goes on. The dropped row's
-    trajectory ends there, the kept row's is the one it has without pruning; keep sees the rows
-    as indices into the caller's crops and the batch's current poses."""
+    """network.Prune: after 2 iterations only the row it keeps goes on. keep sees the caller's
+    indices of the rows that run (a crop that cannot run is not among them), their poses and
+    confidences after iteration 2; the dropped row ends there, marked pruned, the kept one ends
+    where it ends without pruning. A prune at the last iteration does nothing."""
     from scflow2.geometry import perturb_pose
     from scflow2.refine.network import Prune
     from scflow2.refine.stages import Network
@@ -653,35 +654,46 @@ def test_a_pruned_row_leaves_the_batch_and_the_others_go_on_as_before(frame):
     net = Network(ref.graphs, ref.manifest, ref.config, 6, {})
     starts = [_centred(ref, frame, perturb_pose(frame.T_gt, 20.0, 0.01, np.random.default_rng(s))) for s in (1, 2)]
     ctxs = [_context(ref, frame, P) for P in starts]
+    crops = [None] + [c.crop for c in ctxs]
     seen = []
 
-    def keep(rows, P):
-        seen.append((list(rows), P.shape))
-        return np.array([r == 1 for r in rows])
+    def keep(rows, P, confidence):
+        seen.append((list(rows), P.copy(), confidence))
+        return np.array([r == 2 for r in rows])
 
-    a = net.run(ctxs, [c.crop for c in ctxs], passes=1)
-    b = net.run(ctxs, [c.crop for c in ctxs], passes=1, prune=Prune(2, keep))
-    assert seen == [([0, 1], (2, 4, 4))]
-    assert len(a[0].trajectory) == len(a[1].trajectory) == 7 and len(b[0].trajectory) == 3 and len(b[1].trajectory) == 7
-    np.testing.assert_allclose(b[0].trajectory[2], a[0].trajectory[2], atol=1e-9)
-    np.testing.assert_allclose(b[1].trajectory[-1], a[1].trajectory[-1], atol=1e-4)  # (batched onnxruntime numerics)
+    a = net.run([ctxs[0]] + ctxs, crops, passes=1)
+    b = net.run([ctxs[0]] + ctxs, crops, passes=1, prune=Prune(2, keep))
+    assert [r for r, _, _ in seen] == [[1, 2]]
+    np.testing.assert_allclose(seen[0][1], [a[1].trajectory[2], a[2].trajectory[2]], atol=1e-9)
+    assert seen[0][2] is None or seen[0][2].shape == (2,)
+    assert not b[0].ran and b[1].pruned and not b[2].pruned
+    assert len(a[1].trajectory) == len(a[2].trajectory) == len(b[2].trajectory) == 7 and len(b[1].trajectory) == 3
+    np.testing.assert_allclose(b[2].trajectory[-1], a[2].trajectory[-1], atol=1e-4)  # (batched onnxruntime numerics)
+    late = net.run(ctxs, [c.crop for c in ctxs], passes=1, prune=Prune(6, lambda rows, P, c: np.zeros(len(rows), bool)))
+    assert [len(r.trajectory) for r in late] == [7, 7] and not any(r.pruned for r in late)
 
 
 def test_the_multistart_runs_only_its_best_starts_to_the_end(frame, monkeypatch):
-    """The multi-start (made to run) proposes only the network ends of its MULTISTART_PRUNE[1]
-    best starts (of ten), besides the best one's polish / registration; with the pruning moved
-    past the last iteration it proposes all ten."""
+    """The multi-start (made to run, every iteration) proposes the network ends of its ten starts'
+    MULTISTART_KEEP best after MULTISTART_PRUNE_AFTER iterations (the best scores, among those the
+    guard passes), besides the best one's polish / registration; with the pruning moved past the
+    last iteration it proposes all ten."""
     import scflow2.refine.stages as stages
     from scflow2.geometry import perturb_pose
 
-    ref = PoseRefiner.from_onnx(scflow2.default_model_dir(), config=RefinerConfig(multistart_below=1.0))
+    ref = PoseRefiner.from_onnx(scflow2.default_model_dir(), config=RefinerConfig(multistart_below=1.0, early_stop=False))
     ctx = _context(ref, frame, _centred(ref, frame, perturb_pose(frame.T_gt, 40.0, 0.02, np.random.default_rng(5))))
     sel = Selection.start(ctx.score(Candidate(ctx.initial, Source.INITIAL)))
     stage = stages.MultiStartStage(stages.Network(ref.graphs, ref.manifest, ref.config, 6, {}), ref.judge)
     ends = lambda out: [c for c in out if c.source is Source.MULTISTART and c.via == ""]  # noqa: E731
-    pruned, kept = ends(stage.run([ctx], [sel])[0]), stages.MULTISTART_PRUNE[1]
-    monkeypatch.setattr(stages, "MULTISTART_PRUNE", (99, 99))
+    pruned, j, kept = ends(stage.run([ctx], [sel])[0]), stages.MULTISTART_PRUNE_AFTER, stages.MULTISTART_KEEP
+    monkeypatch.setattr(stages, "MULTISTART_PRUNE_AFTER", 99)
     full = ends(stage.run([ctx], [sel])[0])
-    assert 0 < kept < 10 and len(pruned) == kept and len(full) == 10
-    for c in pruned:  # those that went on end where they end without the pruning
-        assert any(np.allclose(c.pose, f.pose, atol=1e-4) for f in full)
+    assert 0 < j < 6 and 0 < kept < 10 and len(pruned) == kept and len(full) == 10
+    at_j = [ref.judge(ctx, Candidate(f.trajectory[j], Source.MULTISTART, floor=ref.config.multistart_below)) for f in full]
+    best = sorted(range(10), key=lambda i: (not at_j[i].rejected, at_j[i].score), reverse=True)[:kept]
+    assert sorted(np.round(c.trajectory[0], 9).tobytes() for c in pruned) == \
+        sorted(np.round(full[i].trajectory[0], 9).tobytes() for i in best)
+    for c in pruned:  # and end where they end without the pruning
+        f = next(f for f in full if np.array_equal(f.trajectory[0], c.trajectory[0]))
+        np.testing.assert_allclose(c.pose, f.pose, atol=1e-4)

@@ -28,6 +28,7 @@ class NetworkRun:
 
     trajectory: list[np.ndarray]
     confidences: list[float] = field(default_factory=list)
+    pruned: bool = False  # stopped by a Prune: not run to the end
 
     @property
     def ran(self) -> bool:
@@ -40,11 +41,12 @@ class NetworkRun:
 
 @dataclass(frozen=True)
 class Prune:
-    """After `after` iterations of a pass, only the rows keep(rows, P) marks go on: rows are the
-    batch's indices into the caller's crops, P (B, 4, 4) their poses; -> (B,) bool."""
+    """After `after` iterations of the first pass (when iterations remain), of the rows still
+    going only those keep(rows, P, confidence) marks go on; the others end there, `pruned`. rows:
+    the caller's index of each crop; P (B, 4, 4) their poses; confidence (B,) or None -> (B,) bool."""
 
     after: int
-    keep: Callable[[list[int], np.ndarray], np.ndarray]
+    keep: Callable[[list[int], np.ndarray, np.ndarray | None], np.ndarray]
 
 
 def _stack(xs, dt=np.float32) -> np.ndarray:
@@ -61,7 +63,7 @@ def iterate(graphs: Graphs, manifest, crops: list[Crop], n_iter: int, runs: list
             diameters: np.ndarray | None = None, prune: Prune | None = None, rows: list[int] | None = None) -> None:
     """One pass for a batch of crops: appends each iteration's pose (and confidence) to runs. With
     diameters ((B,) metres), an object leaves the batch once its update has converged; with prune,
-    the rows it does not keep leave after its iteration (rows: the crops' indices it is given)."""
+    so do the rows it does not keep (rows: the caller's index of each crop)."""
     t0 = time.perf_counter()
     inputs = [(c.inputs, c.grid_real_depth) for c in crops]  # made on first read: crop preparation, not the encoder
     t1 = time.perf_counter()
@@ -105,9 +107,16 @@ def iterate(graphs: Graphs, manifest, crops: list[Crop], n_iter: int, runs: list
                 run.confidences.append(float(it.confidence[b]))
         timings["iterations"] = timings.get("iterations", 0.0) + t3 - t2
         timings["numpy"] = timings.get("numpy", 0.0) + (t2 - t1) + time.perf_counter() - t3
-        going = np.ones(len(runs), bool) if diameters is None else _moved(P_prev, P, diameters / 2) >= CONVERGED_MOVE * diameters
-        if prune is not None and k + 1 == prune.after:
-            going &= np.asarray(prune.keep(rows, P), bool)
+        going = np.ones(len(runs), bool)
+        if diameters is not None:
+            going = _moved(P_prev, P, diameters / 2) >= CONVERGED_MOVE * diameters
+        if prune is not None and k + 1 == prune.after < n_iter and going.any():
+            live = np.flatnonzero(going)
+            conf = None if it.confidence is None else it.confidence[live]
+            cut = live[~np.asarray(prune.keep([rows[i] for i in live], P[live], conf), bool)]
+            going[cut] = False
+            for i in cut:
+                runs[i].pruned = True
         if not going.any():
             break
         if not going.all():  # the converged (or pruned) objects leave the batch
@@ -130,7 +139,7 @@ def run_passes(graphs: Graphs, manifest, crops: list[Crop | None], n_iter: int, 
     for k in range(passes if n_iter else 0):
         if k:  # re-crop, re-render at the last pose
             t0 = time.perf_counter()
-            last = [(i, runs[i].trajectory[-1]) for i, _ in todo]
+            last = [(i, runs[i].trajectory[-1]) for i, _ in todo if not runs[i].pruned]
             todo = [(i, recrop(i, T)) for i, T in last if np.all(np.isfinite(T)) and T[2, 3] > 1e-3]
             todo = [(i, c) for i, c in todo if c is not None and c.runs_network]
             timings["recrop"] = timings.get("recrop", 0.0) + time.perf_counter() - t0

@@ -40,7 +40,7 @@ INITIAL_POLISH = PolishConfig(steps=4, max_renders=1, render_stride=4)  # the in
 INITIAL_POLISH_MIN_MOVE = 0.05  # polish the input too when the best moved its box further (diameters)
 MULTISTART_ANGLE_DEG = 30.0  # rotated starts: -/+ this about each camera axis
 MULTISTART_SHIFT = 0.5  # shifted starts: -/+ this x the diameter along the camera's x and y
-MULTISTART_PRUNE = (4, 4)  # after 4 iterations only each object's 4 best-scoring starts go on (DECISIONS.md)
+MULTISTART_PRUNE_AFTER, MULTISTART_KEEP = 4, 4  # then only each object's 4 best-scoring starts go on (DECISIONS.md)
 TURN_DEG = 30.0  # the turn check's angle about the principal axis
 RELOCATE_STARTS = 3  # placements on the depth edges the stages run again from
 
@@ -197,9 +197,10 @@ def _register(ctx: Context, c: Candidate, floor: float, source: Source = Source.
 
 class MultiStartStage:
     """The network again from the incumbent rotated -/+ 30 deg about each camera axis and shifted
-    -/+ 0.5 diameters across the view (all starts of all objects batched; after a few iterations
-    only each object's best-scoring starts go on, MULTISTART_PRUNE); the best end that passes the
-    guard is polished (and registered if it still scores low). Runs when the best
+    -/+ 0.5 diameters across the view (all starts of all objects batched; after
+    MULTISTART_PRUNE_AFTER iterations only each object's MULTISTART_KEEP best-scoring starts still
+    moving go on, and those stopped there are not proposed); the best end that passes the guard is
+    polished (and registered if it still scores low). Runs when the best
     scores below multistart_below, which a multi-start pose must then reach, and the network's
     confidence is below multistart_max_confidence (the model's calibrated value by default)."""
 
@@ -218,12 +219,11 @@ class MultiStartStage:
                   for H in rotated_starts(sel.best.pose, MULTISTART_ANGLE_DEG, "xyz")
                   + shifted_starts(sel.best.pose, MULTISTART_SHIFT * ctx.mesh.diameter, "xy")]
         start_ctxs = [ctxs[k] for k, _ in starts]
-        dropped: set[int] = set()  # the starts the pruning stopped: not proposed
-        runs = self.net.run(start_ctxs, [self.net.crop(ctxs[k], H) for k, H in starts], passes=1,
-                            prune=Prune(MULTISTART_PRUNE[0], self._best_starts([k for k, _ in starts], start_ctxs, dropped)))
+        prune = Prune(MULTISTART_PRUNE_AFTER, self._best_starts([k for k, _ in starts], start_ctxs))
+        runs = self.net.run(start_ctxs, [self.net.crop(ctxs[k], H) for k, H in starts], passes=1, prune=prune)
         out: list[list[Candidate]] = [[] for _ in ctxs]
-        for i, ((k, _), r) in enumerate(zip(starts, runs)):
-            if r.ran and i not in dropped:
+        for (k, _), r in zip(starts, runs):
+            if r.ran and not r.pruned:
                 out[k].append(self.judge(ctxs[k], _candidate(r, Source.MULTISTART, self.cfg.multistart_below)))
         for k, ctx in enumerate(ctxs):
             ok = [c for c in out[k] if not c.rejected]
@@ -236,18 +236,18 @@ class MultiStartStage:
                     out[k] += _register(ctx, best, self.cfg.multistart_below, Source.MULTISTART)
         return out
 
-    def _best_starts(self, owner: list[int], start_ctxs: list[Context], dropped: set[int]):
-        """The pruning's keep(rows, P): each object's MULTISTART_PRUNE[1] best-scoring starts (those
-        the guard passes first) go on; owner: each start's object; the others are added to dropped."""
-        def keep(rows: list[int], P: np.ndarray) -> np.ndarray:
-            judged = [self.judge(start_ctxs[i], Candidate(P[b], Source.MULTISTART, floor=self.cfg.multistart_below))
+    def _best_starts(self, owner: list[int], start_ctxs: list[Context]):
+        """The pruning's keep: each object's MULTISTART_KEEP best-scoring starts (those the guard
+        passes first) go on; owner: each start's object."""
+        def keep(rows: list[int], P: np.ndarray, confidence: np.ndarray | None) -> np.ndarray:
+            judged = [self.judge(start_ctxs[i], Candidate(P[b], Source.MULTISTART, floor=self.cfg.multistart_below,
+                                                          confidence=None if confidence is None else float(confidence[b])))
                       for b, i in enumerate(rows)]
             going = np.zeros(len(rows), bool)
             for k in {owner[i] for i in rows}:
                 mine = sorted((b for b, i in enumerate(rows) if owner[i] == k),
                               key=lambda b: (not judged[b].rejected, judged[b].score), reverse=True)
-                going[mine[:MULTISTART_PRUNE[1]]] = True
-            dropped.update(i for b, i in enumerate(rows) if not going[b])
+                going[mine[:MULTISTART_KEEP]] = True
             return going
         return keep
 
