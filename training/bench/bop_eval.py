@@ -31,7 +31,7 @@ from scflow2.metrics import (
 from scflow2.render import PreparedMesh, render
 
 from .protocol import ADD_THRESHOLD, LMO_NAMES, MIN_VISIB_FRACT, N_MODEL_POINTS
-from .report import bop_markdown, command_line, peak_rss_mib
+from .report import bop_markdown, command_line, peak_rss_mib, shown_path
 
 
 def _rigid(T: np.ndarray) -> np.ndarray:
@@ -269,7 +269,7 @@ def bench_bop(dataset: str | Path, results_csv: str | Path, out: str | Path | No
         for top in po["top"]:
             top["depth_floor_add_mm"] = 1e3 * floor[(top["scene_id"], top["im_id"], int(obj))][top["gt_index"]]
     lmo = "lmo" in dataset.name.lower() or "lm-o" in dataset.name.lower()
-    res["meta"] = {"command": command, "dataset": str(dataset), "results": str(results_csv), "model": str(model),
+    res["meta"] = {"command": command, "dataset": str(dataset), "results": str(results_csv), "model": shown_path(model),
                    "iterations": iterations if iterations is not None else "model default",
                    "estimates": len(before), "refine_s": refine_s,
                    "refine_ms_per_estimate": 1e3 * refine_s / max(len(before), 1),

@@ -34,7 +34,7 @@ from scflow2.render import PreparedMesh
 from .flops import graph_cost, numpy_matmul_peak_gflops
 from .frames import Frame, initial_poses, make_frames, paper_jitter_pose, zoo_sources
 from .methods import IcpMethod
-from .report import command_line, peak_rss_mib
+from .report import command_line, peak_rss_mib, shown_path
 from .sweep import evaluate_pose, instance_ar
 
 LATENCY_LEVELS = (5, 10, 20, 50)
@@ -251,7 +251,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
               not args.no_progress)
     costs = graph_costs(refiner)
     meta = {"command": command_line(PROG, argv), "date": datetime.now().astimezone().isoformat(timespec="seconds"),
-            "model": str(model), "config": dataclasses.asdict(config), "n": args.n, "paper_n": args.paper_n,
+            "model": shown_path(model), "config": dataclasses.asdict(config), "n": args.n, "paper_n": args.paper_n,
             "seed": args.seed, "levels": list(args.levels), "repeats": args.repeats,
             "meshes": f"validation split of build_zoo(2000, 0, {args.registry_cache}): {len(sources)} novel meshes",
             "symmetries": not args.no_symmetries, "threads": refiner.graphs.threads,

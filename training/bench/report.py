@@ -17,6 +17,14 @@ from scflow2.refine.refiner import CHOSEN
 from .protocol import LEVELS, LMO_SYMMETRIC, N_MODEL_POINTS, PAPER_INIT_AR, PAPER_REFINED_AR, PROTOCOL_CHECK_AR
 
 
+def shown_path(path) -> str:
+    """A path as a report shows it: relative to the repository when inside it."""
+    try:
+        return str(Path(path).resolve().relative_to(Path(__file__).resolve().parents[2]))
+    except ValueError:
+        return str(path)
+
+
 def peak_rss_mib() -> float:
     """Peak resident memory of this process so far (MiB, ru_maxrss)."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0

@@ -37,7 +37,8 @@ from .protocol import (
 )
 from .bop_eval import main_bop
 from .report import (
-    command_line, peak_rss_mib, sanity_lines, write_iteration_report, write_paper_jitter_report, write_sweep_report,
+    command_line, peak_rss_mib, sanity_lines, shown_path, write_iteration_report, write_paper_jitter_report,
+    write_sweep_report,
 )
 
 DESCRIPTION = ("Noise-level benchmark of pose refiners on full 640x480 synthetic RGB-D frames of novel meshes,\n"
@@ -287,7 +288,7 @@ def _run_meta(args: argparse.Namespace, command: str, n: int, levels: list, mesh
 
     model = args.model or default_model_dir()
     return {"command": command,
-            "date": datetime.now().astimezone().isoformat(timespec="seconds"), "model": str(model),
+            "date": datetime.now().astimezone().isoformat(timespec="seconds"), "model": shown_path(model),
             "iterations": args.iterations if args.iterations is not None else "model default",
             "n": n, "seed": args.seed, "meshes": mesh_desc, "levels": levels,
             "symmetries": "identity only" if args.no_symmetries else "found (bench/symmetry.py)",

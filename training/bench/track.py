@@ -39,7 +39,7 @@ from ..data.sequence import PROFILES, RgbdSequence, make_sequence, profile_sourc
 from .frames import Frame, MeshSource
 from .methods import IcpMethod
 from .protocol import ADD_THRESHOLD
-from .report import command_line, peak_rss_mib, pyplot
+from .report import command_line, peak_rss_mib, pyplot, shown_path
 
 PROG = "python -m scflow2_training.bench.track"
 DEFAULT_SEQUENCES = ("slow-object", "medium-object", "fast-object", "slow-camera", "fast-camera", "occluder", "hidden")
@@ -431,7 +431,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     bar.close()
     args.out.mkdir(parents=True, exist_ok=True)
     meta = {"command": command_line(PROG, argv), "date": datetime.now().astimezone().isoformat(timespec="seconds"),
-            "model": _shown(model), "config": dataclasses.asdict(args.tracker_config), "frames": args.frames, "fps": 30.0,
+            "model": shown_path(model), "config": dataclasses.asdict(args.tracker_config), "frames": args.frames, "fps": 30.0,
             "size": [480, 640], "seed": args.seed, "sequences": list(args.sequences), "icp_skipped": icp_skipped,
             "cpu_count": os.cpu_count(), "load_start": load_start, "load_end": os.getloadavg()[0],
             "threads": refiner.graphs.threads, "wall_s": time.perf_counter() - t_start,
@@ -444,14 +444,6 @@ def main(argv: Sequence[str] | None = None) -> dict:
     plot(args.out, data)
     print(md)
     return data
-
-
-def _shown(path: Path) -> str:
-    """A model path relative to the repository when inside it."""
-    try:
-        return str(Path(path).resolve().relative_to(Path(__file__).resolve().parents[2]))
-    except ValueError:
-        return str(path)
 
 
 if __name__ == "__main__":
