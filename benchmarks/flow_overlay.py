@@ -15,7 +15,7 @@ import numpy as np
 
 from scflow2 import PoseRefiner, PoseTracker, TrackerConfig, default_model_dir
 from scflow2.geometry.camera import project
-from scflow2.geometry.se3 import rotation_angle_deg
+from scflow2.geometry.se3 import rotation_angle_deg, se3_act
 from scflow2.overlay import AFTER_BGR, GT_BGR, contour_mask, crop_square, draw_overlay
 from scflow2_training.bench.track import initial_pose, render_frames
 from scflow2_training.data.sequence import make_sequence, profile_sources
@@ -27,7 +27,7 @@ SIDE = 360
 def handle_arrow(img, K, T, centre_obj, handle_obj, colour, box, width):
     """An arrow from the mug's centre towards its handle at pose T, in the panel's crop coordinates."""
     x0, y0, scale = box
-    a, b = project(K, (np.stack([centre_obj, handle_obj]) @ T[:3, :3].T + T[:3, 3]))
+    a, b = project(K, se3_act(T, np.stack([centre_obj, handle_obj])))
     p = lambda q: (int(round((q[0] - x0) * scale)), int(round((q[1] - y0) * scale)))  # noqa: E731
     cv2.arrowedLine(img, p(a), p(b), colour, width, cv2.LINE_AA, tipLength=0.25)
 

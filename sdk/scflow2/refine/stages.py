@@ -218,8 +218,9 @@ class MultiStartStage:
         starts = [(k, H) for k, (ctx, sel) in enumerate(zip(ctxs, sels))
                   for H in rotated_starts(sel.best.pose, MULTISTART_ANGLE_DEG, "xyz")
                   + shifted_starts(sel.best.pose, MULTISTART_SHIFT * ctx.mesh.diameter, "xy")]
-        start_ctxs = [ctxs[k] for k, _ in starts]
-        prune = Prune(MULTISTART_PRUNE_AFTER, self._best_starts([k for k, _ in starts], start_ctxs))
+        owner = [k for k, _ in starts]
+        start_ctxs = [ctxs[k] for k in owner]
+        prune = Prune(MULTISTART_PRUNE_AFTER, self._best_starts(owner, ctxs))
         runs = self.net.run(start_ctxs, [self.net.crop(ctxs[k], H) for k, H in starts], passes=1, prune=prune)
         out: list[list[Candidate]] = [[] for _ in ctxs]
         for (k, _), r in zip(starts, runs):
@@ -236,13 +237,13 @@ class MultiStartStage:
                     out[k] += _register(ctx, best, self.cfg.multistart_below, Source.MULTISTART)
         return out
 
-    def _best_starts(self, owner: list[int], start_ctxs: list[Context]):
+    def _best_starts(self, owner: list[int], ctxs: Sequence[Context]):
         """The pruning's keep: each object's MULTISTART_KEEP best-scoring starts (those the guard
-        passes first) go on; owner: each start's object."""
+        passes first) go on; owner: each start's index into ctxs."""
         def keep(rows: list[int], P: np.ndarray, confidence: np.ndarray | None) -> np.ndarray:
-            judged = [self.judge(start_ctxs[i], Candidate(P[b], Source.MULTISTART, floor=self.cfg.multistart_below,
-                                                          confidence=None if confidence is None else float(confidence[b])))
-                      for b, i in enumerate(rows)]
+            conf = [None] * len(rows) if confidence is None else [float(c) for c in confidence]
+            judged = [self.judge(ctxs[owner[i]], Candidate(P[b], Source.MULTISTART, floor=self.cfg.multistart_below,
+                                                           confidence=conf[b])) for b, i in enumerate(rows)]
             going = np.zeros(len(rows), bool)
             for k in {owner[i] for i in rows}:
                 mine = sorted((b for b, i in enumerate(rows) if owner[i] == k),
