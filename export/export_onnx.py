@@ -41,9 +41,22 @@ def _shapes(path: Path) -> dict[str, list]:
     return {"inputs": {v.name: dims(v) for v in m.graph.input}, "outputs": {v.name: dims(v) for v in m.graph.output}}
 
 
+def _kept_calibration(out: Path, provenance: dict) -> dict | None:
+    """The calibration of a manifest already in `out` when it was exported from the same checkpoint
+    and step (the thresholds belong to the weights; a re-export of new graph code keeps them)."""
+    path = out / "manifest.json"
+    if not path.exists():
+        return None
+    old = json.loads(path.read_text())
+    same = all(old.get("provenance", {}).get(k) == provenance.get(k) for k in ("checkpoint", "step"))
+    return old.get("calibration") if same and provenance.get("checkpoint") else None
+
+
 def export_model(model: SCFlow2Lite, out: Path, provenance: dict | None = None) -> Path:
-    """Write the three graphs and the manifest for `model` into `out`. Returns the manifest path."""
+    """Write the three graphs and the manifest for `model` into `out`. Returns the manifest path.
+    A calibration in `out` from the same checkpoint and step is kept."""
     model = model.eval().float()
+    calibration = _kept_calibration(out, provenance or {})
     cfg = model.cfg
     out.mkdir(parents=True, exist_ok=True)
     ex = example_inputs(cfg)
@@ -89,8 +102,10 @@ def export_model(model: SCFlow2Lite, out: Path, provenance: dict | None = None) 
         "graphs": graphs,
         "provenance": provenance or {},
     }
+    if calibration:
+        manifest["calibration"] = calibration
     path = out / "manifest.json"
-    path.write_text(json.dumps(manifest, indent=2))
+    path.write_text(json.dumps(manifest, indent=1) + "\n")
     return path
 
 

@@ -21,7 +21,7 @@ from scflow2_training.model.config import DepthResidual  # noqa: E402
 from scflow2_training.model.geometry import (  # noqa: E402
     apply_pose_update, pose_induced_flow, project, rot6d_to_matrix, se3_exp,
 )
-from scflow2_training.model.correlation import lookup, lookup_grid_sample  # noqa: E402
+from scflow2_training.model.correlation import build_pyramid, lookup, lookup_grid_sample  # noqa: E402
 from scflow2_training.model.se3_layer import cholesky_solve6, gauss_newton_field, gauss_newton_step, refined_field  # noqa: E402
 
 
@@ -69,11 +69,23 @@ def test_gather_lookup_equals_grid_sample():
     """The exported lookup (one gather a level) is the bilinear, zero-padded grid_sample lookup,
     also for windows partly or wholly off the map (flows of up to 30 cells)."""
     g = torch.Generator().manual_seed(0)
-    pyramid = [torch.randn(2, 256, 16 // 2**lvl, 16 // 2**lvl, generator=g, dtype=torch.float64) for lvl in range(3)]
+    pyramid = [torch.randn(2, (16 // 2**lvl) ** 2, 256, generator=g, dtype=torch.float64) for lvl in range(3)]
     for scale in (0.5, 4.0, 30.0):
         flow = torch.randn(2, 2, 16, 16, generator=g, dtype=torch.float64) * scale
         np.testing.assert_allclose(lookup(pyramid, flow, 3).numpy(), lookup_grid_sample(pyramid, flow, 3).numpy(),
                                    atol=1e-12)
+
+
+def test_pyramid_is_the_pooled_all_pairs_volume():
+    """Level l (real positions of the pooled features against rendered cells) equals the all-pairs
+    volume <f_ren_i, f_real_q> / sqrt(C) average-pooled 2^l x over the real positions."""
+    g = torch.Generator().manual_seed(2)
+    f_ren, f_real = (torch.randn(2, 12, 16, 16, generator=g, dtype=torch.float64) for _ in range(2))
+    full = torch.einsum("bci,bcj->bij", f_ren.reshape(2, 12, 256), f_real.reshape(2, 12, 256)) / 12**0.5
+    for lvl, level in enumerate(build_pyramid(f_ren, f_real, 3)):
+        side = 16 // 2**lvl
+        pooled = torch.nn.functional.avg_pool2d(full.reshape(512, 1, 16, 16), 2**lvl) if lvl else full.reshape(512, 1, 16, 16)
+        np.testing.assert_allclose(level.numpy(), pooled.reshape(2, 256, side * side).transpose(1, 2).numpy(), atol=1e-12)
 
 
 def test_cells_last_solve_equals_the_reference_step():
