@@ -274,3 +274,19 @@ def test_refine_runs_with_torch_unimportable(exported):
     """)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
+
+
+def test_reexport_keeps_the_calibration_of_the_same_checkpoint(exported, tmp_path):
+    """A re-export of the same checkpoint and step keeps the folder's calibration; another
+    checkpoint's export does not inherit it."""
+    model, _ = exported
+    prov = {"checkpoint": "runs/a/model.pt", "step": 10}
+    export_model(model, tmp_path, prov)
+    path = tmp_path / "manifest.json"
+    man = json.loads(path.read_text())
+    man["calibration"] = {"guard_min_confidence": 0.02}
+    path.write_text(json.dumps(man))
+    export_model(model, tmp_path, dict(prov))
+    assert json.loads(path.read_text())["calibration"] == {"guard_min_confidence": 0.02}
+    export_model(model, tmp_path, {"checkpoint": "runs/a/model.pt", "step": 11})
+    assert "calibration" not in json.loads(path.read_text())
