@@ -54,11 +54,13 @@ def test_flop_counter_on_a_graph_of_known_cost():
 
 
 def test_flop_counter_resolves_the_encoders_dynamic_correlation():
-    # the correlation einsum's shapes come from Reshape chains that onnx's own inference leaves open
+    # the correlation MatMuls' shapes come from Reshape chains that onnx's own inference leaves open:
+    # level l pairs (g / 2^l)^2 pooled real positions with the g^2 rendered cells
     m = load_manifest(default_model_dir())
     c = graph_cost(default_model_dir() / m.graphs["encoder"].file)
     cells = m.grid ** 2
-    assert c.by_op["Einsum"] == 2 * m.model_config_["feat_dim"] * cells * cells
+    positions = sum((m.grid >> lvl) ** 2 for lvl in range(m.model_config_["corr_levels"]))
+    assert c.by_op["MatMul"] == 2 * m.model_config_["feat_dim"] * cells * positions
     assert c.by_op["Conv"] > 100e6
 
 
