@@ -127,6 +127,23 @@ def test_compare_prints_before_after(tiny_run, tmp_path, capsys):
     assert (tmp_path / "cmp" / "latency_compare.md").read_text() == printed.rstrip("\n") + "\n"
 
 
+def test_a_baseline_refines_the_same_cases_in_the_same_run(tmp_path):
+    """--baseline-config: both refiners time every case in one run; the baseline's report and the
+    before / after table say so."""
+    data = latency.main(["--out", str(tmp_path), "--n", "2", "--levels", "5", "--paper-n", "0", "--no-icp",
+                         "--no-progress", "--no-symmetries", "--baseline-config", '{"early_stop": false}'])
+    before = json.loads((tmp_path / "latency_before.json").read_text())
+    assert [r["instance"] for r in before["records"]] == [r["instance"] for r in data["records"]]
+    assert before["meta"]["config"]["early_stop"] is False and data["meta"]["config"]["early_stop"] is True
+    assert before["meta"]["paired_with"]["config"]["early_stop"] is True
+    cmp = (tmp_path / "latency_compare.md").read_text()
+    assert "One run: the two refined every case alternately" in cmp and "| L5 |" in cmp
+    assert "alternating case by case with" in (tmp_path / "latency.md").read_text()
+    assert not (tmp_path / "latency_before.png").exists() and (tmp_path / "latency.png").exists()
+    with pytest.raises(SystemExit):
+        latency.parse_args(["--compare", "a.json", "b.json", "--baseline-config", "{}"])
+
+
 def test_stage_summary_and_flops_fallback():
     s = latency_report.stage_summary([{"polish": 1.0, "total": 3.0}, {"total": 5.0, "zeta": 2.0}])
     assert list(s) == ["polish", "total", "zeta"]  # pipeline order, then the unknown keys

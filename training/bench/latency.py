@@ -2,6 +2,7 @@
 same seeds and initial poses), with Open3D ICP on the same cases in the same run:
 
     python -m scflow2_training.bench.latency --out benchmarks/latency [--n 24] [--seed 1]
+    python -m scflow2_training.bench.latency --out DIR --baseline-model BEFORE_DIR [--baseline-config JSON]
     python -m scflow2_training.bench.latency --compare BEFORE.json AFTER.json [--out DIR]
 
 Per case (a noise level's instance, or a paper-jitter instance): the warm refine (every mesh was
@@ -10,6 +11,9 @@ call, with its stage times (`RefineResult.timings_ms`), its `chosen` and the row
 ran; ICP from the same start; the first refine of a newly built `PreparedMesh` of the same mesh
 (its build timed apart); ADD(-S) and BOP AR of each pose. Aggregates and reports:
 latency_report.py; graph FLOPs: flops.py. Times in ms, poses (4, 4) T_cam_obj in metres.
+With --baseline-model (or --baseline-config) a second refiner refines every case in the same run,
+the two alternating which goes first case by case; its report is latency_before.json / .md and
+latency_compare.md the before / after table (ICP runs once a case and is shared).
 """
 
 from __future__ import annotations
@@ -179,9 +183,10 @@ def graph_costs(refiner: PoseRefiner) -> dict[str, dict]:
 
 
 def run(frames: Sequence[Frame], refiner: PoseRefiner, levels: Sequence[int], n: int, paper_n: int, seed: int,
-        repeats: int = 1, icp: bool = True, progress: bool = True) -> dict:
+        repeats: int = 1, icp: bool = True, progress: bool = True, baseline: PoseRefiner | None = None) -> dict:
     """Warm up, then every case in order -> {"records", "icp_skipped" (None or the reason),
-    "meshes_warmed"}."""
+    "meshes_warmed", "baseline_records" (with a baseline refiner: its records of the same cases,
+    the two refiners alternating which goes first)}."""
     from tqdm import tqdm
 
     icp_method, icp_skipped = None, None
@@ -194,12 +199,22 @@ def run(frames: Sequence[Frame], refiner: PoseRefiner, levels: Sequence[int], n:
             print(f"warning: ICP rows skipped: {icp_skipped}", file=sys.stderr)
     else:
         icp_skipped = "--no-icp"
-    counters = count_graph_rows(refiner)
+    refiners = [refiner] + ([baseline] if baseline is not None else [])
+    counters = [count_graph_rows(r) for r in refiners]
     cases = build_cases(frames, levels, n, paper_n, seed)
-    warmed = warm_up(refiner, frames[:max(n, paper_n)], seed)
-    records = [run_case(refiner, icp_method, c, repeats, counters)
-               for c in tqdm(cases, desc="latency", disable=not progress, file=sys.stderr)]
-    return {"records": records, "icp_skipped": icp_skipped, "meshes_warmed": warmed}
+    warmed = [warm_up(r, frames[:max(n, paper_n)], seed) for r in refiners][0]
+    records: list[list[dict]] = [[] for _ in refiners]
+    for i, c in enumerate(tqdm(cases, desc="latency", disable=not progress, file=sys.stderr)):
+        order = list(range(len(refiners)))[::(-1) ** i]  # who goes first alternates case by case
+        done = {j: run_case(refiners[j], icp_method if j == order[0] else None, c, repeats, counters[j]) for j in order}
+        for j in order:
+            if "icp" in done[order[0]]:
+                done[j]["icp"] = done[order[0]]["icp"]
+            records[j].append(done[j])
+    out = {"records": records[0], "icp_skipped": icp_skipped, "meshes_warmed": warmed}
+    if baseline is not None:
+        out["baseline_records"] = records[1]
+    return out
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
@@ -217,18 +232,24 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--registry-cache", type=Path, default=None, help="registry mesh cache to add to the zoo")
     p.add_argument("--no-symmetries", action="store_true", help="ADD-S / MSSD with the identity only")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--baseline-model", type=Path, default=None,
+                   help="a second model folder refining the same cases in the same run (the 'before')")
+    p.add_argument("--baseline-config", default=None,
+                   help="RefinerConfig of the baseline as JSON or a JSON file (default: --config's)")
     p.add_argument("--compare", type=Path, nargs=2, metavar=("BEFORE", "AFTER"), default=None,
                    help="print a before / after table of two latency.json (written to --out when given)")
     args = p.parse_args(argv)
     if args.compare is None and args.out is None:
         p.error("--out is required (unless --compare)")
+    if args.compare is not None and (args.baseline_model or args.baseline_config):
+        p.error("--compare reads two reports; --baseline-model / --baseline-config make them in one run")
     if args.repeats < 1 or args.n < 0 or args.paper_n < 0:
         p.error("--repeats must be >= 1, --n and --paper-n >= 0")
     return args
 
 
 def main(argv: Sequence[str] | None = None) -> dict:
-    from .latency_report import compare_markdown, summarise, write_report
+    from .latency_report import compare_markdown, summarise, write_compare, write_report
 
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parse_args(argv)
@@ -236,19 +257,22 @@ def main(argv: Sequence[str] | None = None) -> dict:
         before, after = (json.loads(Path(p).read_text()) for p in args.compare)
         md = compare_markdown(before, after, *(str(p) for p in args.compare))
         if args.out:
-            args.out.mkdir(parents=True, exist_ok=True)
-            (args.out / "latency_compare.md").write_text(md)
+            write_compare(args.out, md)
         print(md)
         return {"before": before, "after": after, "markdown": md}
     t_start = time.perf_counter()
     model = args.model or default_model_dir()
     config = config_from_json(args.config)
     refiner = PoseRefiner.from_onnx(model, config=config)
+    paired = args.baseline_model is not None or args.baseline_config is not None
+    base_model = args.baseline_model or model
+    base_config = config_from_json(args.baseline_config) if args.baseline_config is not None else config
+    baseline = PoseRefiner.from_onnx(base_model, config=base_config) if paired else None
     sources = zoo_sources(registry_cache=args.registry_cache)
     frames = make_frames(sources, max(args.n, args.paper_n), args.seed, not args.no_progress,
                          symmetries=not args.no_symmetries)
     res = run(frames, refiner, args.levels, args.n, args.paper_n, args.seed, args.repeats, not args.no_icp,
-              not args.no_progress)
+              not args.no_progress, baseline)
     costs = graph_costs(refiner)
     meta = {"command": command_line(PROG, argv), "date": datetime.now().astimezone().isoformat(timespec="seconds"),
             "model": shown_path(model), "config": dataclasses.asdict(config), "n": args.n, "paper_n": args.paper_n,
@@ -258,8 +282,21 @@ def main(argv: Sequence[str] | None = None) -> dict:
             "meshes_warmed": res["meshes_warmed"], "icp_skipped": res["icp_skipped"],
             "numpy_peak_gflops": numpy_matmul_peak_gflops(), "wall_s": time.perf_counter() - t_start,
             "peak_rss_mib": peak_rss_mib()}
+    if paired:
+        meta["paired_with"] = {"model": shown_path(base_model), "config": dataclasses.asdict(base_config)}
     out = {"meta": meta, "graphs": costs, "aggregates": summarise(res["records"], costs), "records": res["records"]}
     md = write_report(args.out, out)
+    if paired:
+        base_costs = graph_costs(baseline)
+        bmeta = {**meta, "model": shown_path(base_model), "config": dataclasses.asdict(base_config),
+                 "paired_with": {"model": shown_path(model), "config": dataclasses.asdict(config)}}
+        before = {"meta": bmeta, "graphs": base_costs, "aggregates": summarise(res["baseline_records"], base_costs),
+                  "records": res["baseline_records"]}
+        write_report(args.out, before, "latency_before", plot_it=False)
+        cmp = compare_markdown(before, out, str(args.out / "latency_before.json"), str(args.out / "latency.json"))
+        write_compare(args.out, cmp)
+        md += "\n" + cmp
+        out["before"] = before
     print(md)
     return out
 

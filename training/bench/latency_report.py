@@ -129,6 +129,8 @@ def _time_lines(meta: dict, agg: dict) -> list[str]:
              f"{meta['meshes']} ({meta['meshes_warmed']} in these frames, each prepared and refined once before timing); "
              f"wall time {meta['wall_s']:.0f} s; peak memory {meta['peak_rss_mib']:.0f} MiB; "
              f"numpy float32 matmul peak {meta['numpy_peak_gflops']:.1f} GFLOP/s.", "",
+             *([f"In the same run, alternating case by case with `{meta['paired_with']['model']}` "
+                "(latency_compare.md).", ""] if meta.get("paired_with") else []),
              "Warm refine: the wall time of `refine` on a mesh already prepared and refined once. First refine: "
              "the first `refine` of a newly built `PreparedMesh` (its build and `PoseRefiner.prepare_mesh`, which builds what refine needs, timed apart as `prepare`).", "",
              "## Refine time (ms)", ""]
@@ -197,11 +199,12 @@ def _flops_lines(agg: dict, costs: dict, peak: float) -> list[str]:
                            for k, a in agg.items() for n in [a["network"]]])
 
 
-def markdown(data: dict) -> str:
-    """latency.md: times, ICP, accuracy, stages, chosen, FLOPs."""
+def markdown(data: dict, image: str | None = "latency.png") -> str:
+    """latency.md: times, ICP, accuracy, stages, chosen, FLOPs (and the plot `image`)."""
     meta, agg = data["meta"], data["aggregates"]
     lines = (_time_lines(meta, agg) + _accuracy_lines(agg) + _stage_lines(agg)
-             + _flops_lines(agg, data["graphs"], meta["numpy_peak_gflops"]) + ["", "![latency](latency.png)", ""])
+             + _flops_lines(agg, data["graphs"], meta["numpy_peak_gflops"]))
+    lines += ["", f"![latency]({image})", ""] if image else [""]
     return "\n".join(lines)
 
 
@@ -242,15 +245,22 @@ def _json_default(x):
     raise TypeError(f"not JSON serialisable: {type(x).__name__}")
 
 
-def write_report(out: Path, data: dict) -> str:
-    """latency.json, latency.md and latency.png into out -> the markdown."""
+def write_report(out: Path, data: dict, stem: str = "latency", plot_it: bool = True) -> str:
+    """STEM.json, STEM.md and (plot_it) STEM.png into out -> the markdown."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "latency.json").write_text(json.dumps(data, indent=1, default=_json_default))
-    md = markdown(data)
-    (out / "latency.md").write_text(md)
-    plot(out / "latency.png", data)
+    (out / f"{stem}.json").write_text(json.dumps(data, indent=1, default=_json_default))
+    md = markdown(data, f"{stem}.png" if plot_it else None)
+    (out / f"{stem}.md").write_text(md)
+    if plot_it:
+        plot(out / f"{stem}.png", data)
     return md
+
+
+def write_compare(out: Path, md: str) -> None:
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "latency_compare.md").write_text(md)
 
 
 # ---------------------------------------------------------------- before / after
@@ -265,8 +275,12 @@ def compare_markdown(before: dict, after: dict, name_before: str = "before", nam
     same = [k for k in ("n", "paper_n", "seed", "levels", "model") if mb.get(k) != ma.get(k)]
     if same:
         lines += [f"**Not the same cases**: {', '.join(f'{k} {mb.get(k)} vs {ma.get(k)}' for k in same)}.", ""]
-    lines += [f"Two runs: timings compare only on the same idle machine (numpy matmul peak {mb['numpy_peak_gflops']:.1f} "
-              f"vs {ma['numpy_peak_gflops']:.1f} GFLOP/s).", ""]
+    if mb.get("paired_with") and mb["date"] == ma["date"]:
+        lines += ["One run: the two refined every case alternately (who went first alternating case by case), so "
+                  "their timings compare directly.", ""]
+    else:
+        lines += [f"Two runs: timings compare only on the same idle machine (numpy matmul peak {mb['numpy_peak_gflops']:.1f} "
+                  f"vs {ma['numpy_peak_gflops']:.1f} GFLOP/s).", ""]
     rows = []
     for k in [k for k in before["aggregates"] if k in after["aggregates"]]:
         b, a = before["aggregates"][k], after["aggregates"][k]
