@@ -137,7 +137,7 @@ def test_a_baseline_refines_the_same_cases_in_the_same_run(tmp_path):
     assert before["meta"]["config"]["early_stop"] is False and data["meta"]["config"]["early_stop"] is True
     assert before["meta"]["paired_with"]["config"]["early_stop"] is True
     cmp = (tmp_path / "latency_compare.md").read_text()
-    assert "One run: the two refined every case alternately" in cmp and "| L5 |" in cmp
+    assert "One run: the two refined every case alternately" in cmp and "| L5 |" in cmp and "Not the same cases" not in cmp
     assert "alternating case by case with" in (tmp_path / "latency.md").read_text()
     assert not (tmp_path / "latency_before.png").exists() and (tmp_path / "latency.png").exists()
     with pytest.raises(SystemExit):

@@ -270,12 +270,13 @@ def compare_markdown(before: dict, after: dict, name_before: str = "before", nam
     """A before / after table of two latency.json: per case label present in both, p50 / p90 /
     max and the first refine's p50 (ms), the ICP ratio, ADD(-S) and BOP AR (x 100)."""
     mb, ma = before["meta"], after["meta"]
-    lines = ["# Latency before / after", "", f"Before: `{name_before}` ({mb['date']}): `{mb['command']}`  ",
-             f"After: `{name_after}` ({ma['date']}): `{ma['command']}`", ""]
-    same = [k for k in ("n", "paper_n", "seed", "levels", "model") if mb.get(k) != ma.get(k)]
+    paired = bool(mb.get("paired_with")) and mb["date"] == ma["date"]
+    lines = ["# Latency before / after", "", f"Before: `{name_before}` ({mb['date']}, model `{mb['model']}`): `{mb['command']}`  ",
+             f"After: `{name_after}` ({ma['date']}, model `{ma['model']}`): `{ma['command']}`", ""]
+    same = [k for k in ("n", "paper_n", "seed", "levels") + (() if paired else ("model",)) if mb.get(k) != ma.get(k)]
     if same:
         lines += [f"**Not the same cases**: {', '.join(f'{k} {mb.get(k)} vs {ma.get(k)}' for k in same)}.", ""]
-    if mb.get("paired_with") and mb["date"] == ma["date"]:
+    if paired:
         lines += ["One run: the two refined every case alternately (who went first alternating case by case), so "
                   "their timings compare directly.", ""]
     else:
