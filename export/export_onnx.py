@@ -43,18 +43,24 @@ def _shapes(path: Path) -> dict[str, list]:
 
 def _kept_calibration(out: Path, provenance: dict) -> dict | None:
     """The calibration of a manifest already in `out` when it was exported from the same checkpoint
-    and step (the thresholds belong to the weights; a re-export of new graph code keeps them)."""
+    (the same provenance: path, step and validation record, whose time tells a retrain apart); the
+    thresholds belong to the weights, so a re-export of new graph code keeps them."""
     path = out / "manifest.json"
-    if not path.exists():
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None  # no manifest, or one that cannot be read: nothing to keep
+    if not (isinstance(old, dict) and old.get("calibration") and provenance.get("checkpoint")):
         return None
-    old = json.loads(path.read_text())
-    same = all(old.get("provenance", {}).get(k) == provenance.get(k) for k in ("checkpoint", "step"))
-    return old.get("calibration") if same and provenance.get("checkpoint") else None
+    same = (old.get("provenance") or {}) == json.loads(json.dumps(provenance))
+    print(f"{'kept' if same else 'dropped'} the calibration of {path}"
+          + ("" if same else " (exported from another checkpoint)"))
+    return old["calibration"] if same else None
 
 
 def export_model(model: SCFlow2Lite, out: Path, provenance: dict | None = None) -> Path:
     """Write the three graphs and the manifest for `model` into `out`. Returns the manifest path.
-    A calibration in `out` from the same checkpoint and step is kept."""
+    A calibration in `out` from the same checkpoint (the same provenance) is kept."""
     model = model.eval().float()
     calibration = _kept_calibration(out, provenance or {})
     cfg = model.cfg

@@ -56,7 +56,9 @@ def example_inputs(cfg: ModelConfig, batch: int = 2) -> dict[str, tuple[torch.Te
     enc = (r(batch, 3, S, S), r(batch, 4, S, S) - 0.5, r(batch, 3, S, S), r(batch, 4, S, S) - 0.5)
     K = torch.tensor([[60.0, 0, g / 2 - 0.5], [0, 60.0, g / 2 - 0.5], [0, 0, 1]]).expand(batch, 3, 3).contiguous()
     depth = 0.5 + 0.1 * r(batch, 1, g, g)
-    it = (r(batch, N, N), r(batch, (g // 2) ** 2, N), r(batch, (g // 4) ** 2, N), torch.tanh(r(batch, cfg.hidden_dim, g, g)),
+    # the pyramid levels as EncoderGraph gives them: (g / 2^l)^2 positions, one where it pads a level
+    pyr = [r(batch, (g >> lvl) ** 2 if lvl < cfg.corr_levels else 1, N) for lvl in range(3)]
+    it = (*pyr, torch.tanh(r(batch, cfg.hidden_dim, g, g)),
           r(batch, 3 * cfg.context_dim, g, g), r(batch, cfg.ae_dim, g, g) - 0.5, r(batch, 2, g, g) - 0.5,
           r(batch, 2, g, g) - 0.5, torch.eye(3).expand(batch, 3, 3).contiguous(), 0.01 * r(batch, 3), depth,
           depth + 0.01 * r(batch, 1, g, g), (r(batch, 1, g, g) > 0.3).float(), K)

@@ -127,17 +127,29 @@ def test_compare_prints_before_after(tiny_run, tmp_path, capsys):
     assert (tmp_path / "cmp" / "latency_compare.md").read_text() == printed.rstrip("\n") + "\n"
 
 
-def test_a_baseline_refines_the_same_cases_in_the_same_run(tmp_path):
-    """--baseline-config: both refiners time every case in one run; the baseline's report and the
-    before / after table say so."""
+def test_a_baseline_refines_the_same_cases_in_the_same_run(tmp_path, monkeypatch):
+    """--baseline-config: both refiners refine every case in one run, who goes first alternating;
+    each report holds its own refiner's outcomes; the before / after table says so."""
+    order, run_case = [], latency.run_case
+
+    def logged(refiner, icp, case, repeats, counters):
+        order.append(refiner.config.early_stop)
+        return run_case(refiner, icp, case, repeats, counters)
+
+    monkeypatch.setattr(latency, "run_case", logged)
     data = latency.main(["--out", str(tmp_path), "--n", "2", "--levels", "5", "--paper-n", "0", "--no-icp",
                          "--no-progress", "--no-symmetries", "--baseline-config", '{"early_stop": false}'])
+    assert order == [True, False, False, True]
     before = json.loads((tmp_path / "latency_before.json").read_text())
     assert [r["instance"] for r in before["records"]] == [r["instance"] for r in data["records"]]
     assert before["meta"]["config"]["early_stop"] is False and data["meta"]["config"]["early_stop"] is True
     assert before["meta"]["paired_with"]["config"]["early_stop"] is True
+    for b, a in zip(before["records"], data["records"]):  # without the early stop every iteration runs
+        if "encoder" in a["scflow2"]["timings_ms"]:
+            assert b["scflow2"]["graph_rows"]["iteration"] >= a["scflow2"]["graph_rows"]["iteration"]
     cmp = (tmp_path / "latency_compare.md").read_text()
     assert "One run: the two refined every case alternately" in cmp and "| L5 |" in cmp and "Not the same cases" not in cmp
+    assert "`early_stop` False vs True" in cmp
     assert "alternating case by case with" in (tmp_path / "latency.md").read_text()
     assert not (tmp_path / "latency_before.png").exists() and (tmp_path / "latency.png").exists()
     with pytest.raises(SystemExit):

@@ -276,17 +276,40 @@ def test_refine_runs_with_torch_unimportable(exported):
     assert out.returncode == 0, out.stderr
 
 
-def test_reexport_keeps_the_calibration_of_the_same_checkpoint(exported, tmp_path):
-    """A re-export of the same checkpoint and step keeps the folder's calibration; another
-    checkpoint's export does not inherit it."""
+def test_reexport_keeps_the_calibration_of_the_same_checkpoint(exported, tmp_path, capsys):
+    """A re-export of the same checkpoint (the same provenance) keeps the folder's calibration;
+    another step, or the same step retrained (another validation record), does not inherit it; an
+    unreadable manifest is replaced."""
     model, _ = exported
-    prov = {"checkpoint": "runs/a/model.pt", "step": 10}
-    export_model(model, tmp_path, prov)
+    prov = {"checkpoint": "runs/a/model.pt", "step": 10, "validation": {"time": 1.0}}
     path = tmp_path / "manifest.json"
+    path.write_text("{not json")
+    export_model(model, tmp_path, prov)
     man = json.loads(path.read_text())
     man["calibration"] = {"guard_min_confidence": 0.02}
     path.write_text(json.dumps(man))
-    export_model(model, tmp_path, dict(prov))
+    export_model(model, tmp_path, json.loads(json.dumps(prov)))
     assert json.loads(path.read_text())["calibration"] == {"guard_min_confidence": 0.02}
-    export_model(model, tmp_path, {"checkpoint": "runs/a/model.pt", "step": 11})
-    assert "calibration" not in json.loads(path.read_text())
+    assert "kept the calibration" in capsys.readouterr().out
+    for other in ({**prov, "step": 11}, {**prov, "validation": {"time": 2.0}}):
+        man = json.loads(path.read_text())
+        man["calibration"], man["provenance"] = {"guard_min_confidence": 0.02}, prov
+        path.write_text(json.dumps(man))
+        export_model(model, tmp_path, other)
+        assert "calibration" not in json.loads(path.read_text())
+        assert "dropped the calibration" in capsys.readouterr().out
+
+
+def test_a_two_level_pyramid_exports_and_refines(tmp_path, frame):
+    """corr_levels=2: the encoder pads the third level to one position, the iteration graph has no
+    input for it, and the SDK refines with the folder."""
+    torch.manual_seed(0)
+    model = SCFlow2Lite(ModelConfig(corr_levels=2, test_iters=2))
+    export_model(model, tmp_path, {"note": "test"})
+    ref = PoseRefiner.from_onnx(tmp_path)
+    assert "corr2" not in {i.name for i in ref.graphs.sessions["iteration"].get_inputs()}
+    ex = example_inputs(model.cfg, batch=1)
+    assert ref.graphs.encode(*(x.numpy() for x in ex["encoder"])).corr[2].shape == (1, 1, model.cfg.grid ** 2)
+    rgb, depth, K, pm, T = frame
+    res = ref.refine(rgb, depth, K, pm, perturb_pose(T, 5.0, 0.005, np.random.default_rng(0)))
+    assert len(res.poses) >= 2 and np.isfinite(res.pose).all()  # the network ran

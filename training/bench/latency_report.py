@@ -270,7 +270,8 @@ def compare_markdown(before: dict, after: dict, name_before: str = "before", nam
     """A before / after table of two latency.json: per case label present in both, p50 / p90 /
     max and the first refine's p50 (ms), the ICP ratio, ADD(-S) and BOP AR (x 100)."""
     mb, ma = before["meta"], after["meta"]
-    paired = bool(mb.get("paired_with")) and mb["date"] == ma["date"]
+    paired = (bool(mb.get("paired_with")) and mb["date"] == ma["date"]
+              and mb["paired_with"] == {"model": ma["model"], "config": ma.get("config")})
     lines = ["# Latency before / after", "", f"Before: `{name_before}` ({mb['date']}, model `{mb['model']}`): `{mb['command']}`  ",
              f"After: `{name_after}` ({ma['date']}, model `{ma['model']}`): `{ma['command']}`", ""]
     same = [k for k in ("n", "paper_n", "seed", "levels") + (() if paired else ("model",)) if mb.get(k) != ma.get(k)]
@@ -279,6 +280,9 @@ def compare_markdown(before: dict, after: dict, name_before: str = "before", nam
     if paired:
         lines += ["One run: the two refined every case alternately (who went first alternating case by case), so "
                   "their timings compare directly.", ""]
+        diff = {k: (v, ma["config"].get(k)) for k, v in (mb.get("config") or {}).items() if ma["config"].get(k) != v}
+        if diff:
+            lines += ["Settings that differ (before vs after): " + ", ".join(f"`{k}` {b} vs {a}" for k, (b, a) in diff.items()) + ".", ""]
     else:
         lines += [f"Two runs: timings compare only on the same idle machine (numpy matmul peak {mb['numpy_peak_gflops']:.1f} "
                   f"vs {ma['numpy_peak_gflops']:.1f} GFLOP/s).", ""]
