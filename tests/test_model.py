@@ -69,11 +69,12 @@ def test_gather_lookup_equals_grid_sample():
     """The exported lookup (one gather a level) is the bilinear, zero-padded grid_sample lookup,
     also for windows partly or wholly off the map (flows of up to 30 cells)."""
     g = torch.Generator().manual_seed(0)
-    pyramid = [torch.randn(2, (16 // 2**lvl) ** 2, 256, generator=g, dtype=torch.float64) for lvl in range(3)]
-    for scale in (0.5, 4.0, 30.0):
-        flow = torch.randn(2, 2, 16, 16, generator=g, dtype=torch.float64) * scale
-        np.testing.assert_allclose(lookup(pyramid, flow, 3).numpy(), lookup_grid_sample(pyramid, flow, 3).numpy(),
-                                   atol=1e-12)
+    for side in (16, 15):  # an odd grid: the levels' floored sides (15, 7, 3)
+        pyramid = [torch.randn(2, (side >> lvl) ** 2, side * side, generator=g, dtype=torch.float64) for lvl in range(3)]
+        for scale in (0.5, 4.0, 30.0):
+            flow = torch.randn(2, 2, side, side, generator=g, dtype=torch.float64) * scale
+            np.testing.assert_allclose(lookup(pyramid, flow, 3).numpy(), lookup_grid_sample(pyramid, flow, 3).numpy(),
+                                       atol=1e-12)
 
 
 def test_pyramid_is_the_pooled_all_pairs_volume():
