@@ -149,7 +149,7 @@ def test_a_baseline_refines_the_same_cases_in_the_same_run(tmp_path, monkeypatch
             assert b["scflow2"]["graph_rows"]["iteration"] >= a["scflow2"]["graph_rows"]["iteration"]
     cmp = (tmp_path / "latency_compare.md").read_text()
     assert "One run: the two refined every case alternately" in cmp and "| L5 |" in cmp and "Not the same cases" not in cmp
-    assert "`early_stop` False vs True" in cmp
+    assert "`early_stop` False vs True" in cmp and "Per case, after / before" in cmp and "| L5 | 2 |" in cmp
     assert "alternating case by case with" in (tmp_path / "latency.md").read_text()
     assert not (tmp_path / "latency_before.png").exists() and (tmp_path / "latency.png").exists()
     with pytest.raises(SystemExit):

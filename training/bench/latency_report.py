@@ -266,6 +266,22 @@ def write_compare(out: Path, md: str) -> None:
 # ---------------------------------------------------------------- before / after
 
 
+def _paired_lines(before: Sequence[dict], after: Sequence[dict]) -> list[str]:
+    """Per case label, the median and quartiles of each case's after / before time (the same
+    cases in the same order) for the refine and its network iterations."""
+    rows = []
+    for label in dict.fromkeys(r["label"] for r in after):
+        pairs = [(a["scflow2"], b["scflow2"]) for a, b in zip(after, before) if a["label"] == label == b["label"]]
+        q = np.percentile([a["ms"] / b["ms"] for a, b in pairs], [25, 50, 75])
+        its = [a["timings_ms"]["iterations"] / b["timings_ms"]["iterations"] for a, b in pairs
+               if a["timings_ms"].get("iterations") and b["timings_ms"].get("iterations")]
+        qi = np.percentile(its, [25, 50, 75]) if its else None
+        rows.append([label, str(len(pairs)), f"{q[1]:.3f}", f"{q[0]:.3f}-{q[2]:.3f}",
+                     f"{qi[1]:.3f}" if qi is not None else "-", f"{qi[0]:.3f}-{qi[2]:.3f}" if qi is not None else "-"])
+    return ["Per case, after / before (the two times of the same case):", ""] + _table(
+        ["cases", "n", "refine median", "refine quartiles", "iterations median", "iterations quartiles"], rows)
+
+
 def compare_markdown(before: dict, after: dict, name_before: str = "before", name_after: str = "after") -> str:
     """A before / after table of two latency.json: per case label present in both, p50 / p90 /
     max and the first refine's p50 (ms), the ICP ratio, ADD(-S) and BOP AR (x 100)."""
@@ -298,6 +314,8 @@ def compare_markdown(before: dict, after: dict, name_before: str = "before", nam
             cells += [_pct(b["accuracy"]["scflow2"][m]), _pct(a["accuracy"]["scflow2"][m])]
         cells += [_pct(b["accuracy"]["scflow2"]["degraded"]), _pct(a["accuracy"]["scflow2"]["degraded"])]
         rows.append(cells)
+    if paired:
+        lines += _paired_lines(before["records"], after["records"]) + [""]
     head = ["cases"] + [f"{q} {w}" for q in ("p50", "p90", "max") for w in ("before", "after", "change")]
     head += ["first p50 before", "after", "/ ICP before", "after", "ADD(-S) before", "after", "AR before", "after",
              "made worse before", "after"]
