@@ -12,6 +12,7 @@ import torch
 from torch import nn
 
 from scflow2_training.model import ModelConfig, SCFlow2Lite
+from scflow2_training.model.correlation import level_sizes
 
 ENCODER_INPUTS = ["real_rgb", "real_xyz", "ren_rgb", "ren_xyz"]
 ENCODER_OUTPUTS = ["corr0", "corr1", "corr2", "h0", "inp"]
@@ -57,7 +58,7 @@ def example_inputs(cfg: ModelConfig, batch: int = 2) -> dict[str, tuple[torch.Te
     K = torch.tensor([[60.0, 0, g / 2 - 0.5], [0, 60.0, g / 2 - 0.5], [0, 0, 1]]).expand(batch, 3, 3).contiguous()
     depth = 0.5 + 0.1 * r(batch, 1, g, g)
     # the pyramid levels as EncoderGraph gives them: (g / 2^l)^2 positions, one where it pads a level
-    pyr = [r(batch, (g >> lvl) ** 2 if lvl < cfg.corr_levels else 1, N) for lvl in range(3)]
+    pyr = [r(batch, side ** 2 if lvl < cfg.corr_levels else 1, N) for lvl, side in enumerate(level_sizes(g, 3))]
     it = (*pyr, torch.tanh(r(batch, cfg.hidden_dim, g, g)),
           r(batch, 3 * cfg.context_dim, g, g), r(batch, cfg.ae_dim, g, g) - 0.5, r(batch, 2, g, g) - 0.5,
           r(batch, 2, g, g) - 0.5, torch.eye(3).expand(batch, 3, 3).contiguous(), 0.01 * r(batch, 3), depth,

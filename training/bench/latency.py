@@ -202,15 +202,19 @@ def run(frames: Sequence[Frame], refiner: PoseRefiner, levels: Sequence[int], n:
     refiners = [refiner] + ([baseline] if baseline is not None else [])
     counters = [count_graph_rows(r) for r in refiners]
     cases = build_cases(frames, levels, n, paper_n, seed)
-    warmed = [warm_up(r, frames[:max(n, paper_n)], seed) for r in refiners][0]
+    warmed = warm_up(refiner, frames[:max(n, paper_n)], seed)
+    if baseline is not None:
+        warm_up(baseline, frames[:max(n, paper_n)], seed)
     records: list[list[dict]] = [[] for _ in refiners]
     for i, c in enumerate(tqdm(cases, desc="latency", disable=not progress, file=sys.stderr)):
-        order = list(range(len(refiners)))[::(-1) ** i]  # who goes first alternates case by case
-        done = {j: run_case(refiners[j], icp_method if j == order[0] else None, c, repeats, counters[j]) for j in order}
-        for j in order:
-            if "icp" in done[order[0]]:
-                done[j]["icp"] = done[order[0]]["icp"]
-            records[j].append(done[j])
+        first, *rest = list(range(len(refiners)))[::(-1) ** i]  # who goes first alternates case by case
+        done = {first: run_case(refiners[first], icp_method, c, repeats, counters[first])}
+        for j in rest:  # the same start: ICP's result is shared
+            done[j] = run_case(refiners[j], None, c, repeats, counters[j])
+            if "icp" in done[first]:
+                done[j]["icp"] = done[first]["icp"]
+        for j, rec in done.items():
+            records[j].append(rec)
     out = {"records": records[0], "icp_skipped": icp_skipped, "meshes_warmed": warmed}
     if baseline is not None:
         out["baseline_records"] = records[1]

@@ -132,7 +132,7 @@ class Graphs:
                                  f"({sorted(_ITERATION_FIELDS)}, confidence optional); re-export the model.")
         self._iteration_names = names
         # a model with fewer than 3 pyramid levels has no input for the padded ones
-        self._iteration_inputs = {i.name for i in self.sessions["iteration"].get_inputs()}
+        self.iteration_inputs = frozenset(i.name for i in self.sessions["iteration"].get_inputs())
         if _SHARED_POOL["ready"]:
             self.threads = f"shared pool of {SHARED_POOL_THREADS}" + (
                 f" (threads={threads} not applied: a shared pool already serves this process)" if threads else "")
@@ -148,7 +148,6 @@ class Graphs:
     def iterate(self, feeds: dict[str, np.ndarray]) -> IterationOut:
         sess = self.sessions["iteration"]
         names = self._iteration_names
-        feeds = {k: v for k, v in feeds.items() if k in self._iteration_inputs}
         return IterationOut(**{_ITERATION_FIELDS[n]: v for n, v in zip(names, sess.run(names, feeds))})
 
     def pose_head(self, field: np.ndarray) -> PoseHeadOut:

@@ -78,6 +78,7 @@ def iterate(graphs: Graphs, manifest, crops: list[Crop], n_iter: int, runs: list
              "real_depth": _stack([d[None] for _, d in inputs]),
              "grid_mask": _stack([c.grid_mask[None] for c in crops]), "K_grid": _stack([c.K_grid for c in crops]),
              "corr0": enc.corr[0], "corr1": enc.corr[1], "corr2": enc.corr[2], "inp": enc.inp}
+    fixed = {name: v for name, v in fixed.items() if name in graphs.iteration_inputs}  # (padded levels: none)
     h, ae = enc.h0, np.zeros((B, manifest.ae_dim, g, g), np.float32)
     lookup = np.zeros((B, 2, g, g), np.float32)
     uv0 = [reference_projection(c.grid_xyz, c.K_grid, c.P0) for c in crops]  # constant over iterations
