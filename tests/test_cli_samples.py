@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 import scflow2
+from scflow2 import RefinerConfig
 from scflow2.bop import read_results_csv
 from scflow2.cli import main as cli_main
 from scflow2.demo import sample_frame
@@ -130,8 +131,9 @@ def test_no_relocate_and_network_below_set_the_refiners_config_for_refine_and_re
         on, off = build_parser().parse_args(cmd), build_parser().parse_args(cmd + ["--no-relocate"])
         assert not on.no_relocate and off.no_relocate
         assert _model(on).config.relocate_below == 0.5 and _model(off).config.relocate_below == 0.0
-        fast = build_parser().parse_args(cmd + ["--network-below", "0.8"])
-        assert _model(on).config.network_below == 0.0 and _model(fast).config.network_below == 0.8
+        fast, every = (build_parser().parse_args(cmd + ["--network-below", v]) for v in ("0.8", "0"))
+        assert _model(on).config.network_below == RefinerConfig().network_below == 0.85
+        assert _model(fast).config.network_below == 0.8 and _model(every).config.network_below == 0.0
         assert _config(fast).network_below == 0.8  # (the Ray engine's workers get the same config)
         for bad in ("1.5", "-0.1", "fast", "nan"):  # a bad flag: exit 2 before any input is read
             with pytest.raises(SystemExit) as exit_:

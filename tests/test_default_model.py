@@ -59,7 +59,7 @@ def test_bundled_trajectory_matches_torch(trained):
     from scflow2.demo import sample_frame
 
     f = sample_frame(0)
-    ref = scflow2.PoseRefiner.from_onnx(scflow2.default_model_dir(), config=scflow2.RefinerConfig(early_stop=False))
+    ref = scflow2.PoseRefiner.from_onnx(scflow2.default_model_dir(), config=scflow2.RefinerConfig(early_stop=False, network_below=0.0))
     P0 = perturb_pose(f.T_gt, 8, 0.008, np.random.default_rng(2))
     res = ref.refine(f.rgb, f.depth, f.K, f.mesh, P0, iterations=8)
     batch, C = torch_batch(ref, f.rgb, f.depth, f.K, f.mesh, P0)

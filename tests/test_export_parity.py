@@ -81,7 +81,7 @@ def test_graph_outputs_match_torch(exported):
 def test_refine_loop_matches_torch(exported, frame):
     model, folder = exported
     rgb, depth, K, pm, T = frame
-    ref = PoseRefiner.from_onnx(folder, config=scflow2.RefinerConfig(early_stop=False))  # every iteration, as torch
+    ref = PoseRefiner.from_onnx(folder, config=scflow2.RefinerConfig(early_stop=False, network_below=0.0))  # every iteration, as torch
     P0 = perturb_pose(T, 8, 0.008, np.random.default_rng(3))
     res = ref.refine(rgb, depth, K, pm, P0, iterations=8)
     batch, C = torch_batch(ref, rgb, depth, K, pm, P0)
@@ -172,7 +172,7 @@ def test_confidence_guard(exported, frame):
     _, folder = exported
     rgb, depth, K, pm, T = frame
     T0 = perturb_pose(T, 5.0, 0.005, np.random.default_rng(3))
-    res = PoseRefiner.from_onnx(folder).refine(rgb, depth, K, pm, T0)
+    res = PoseRefiner.from_onnx(folder, config=RefinerConfig(network_below=0.0)).refine(rgb, depth, K, pm, T0)
     assert res.confidence is not None and 0.0 < res.confidence < 1.0
     cfg = RefinerConfig(guard=GuardConfig(min_confidence=min(res.confidence + 0.01, 0.999)), select_by_score=False)
     low = PoseRefiner.from_onnx(folder, config=cfg).refine(rgb, depth, K, pm, T0)
@@ -191,7 +191,7 @@ def test_guard_threshold_comes_from_the_manifest_unless_configured(exported, fra
     assert PoseRefiner.from_onnx(folder).min_confidence == 0.0  # exported without a calibration
     rgb, depth, K, pm, T = frame
     T0 = perturb_pose(T, 5.0, 0.005, np.random.default_rng(3))
-    conf = PoseRefiner.from_onnx(folder).refine(rgb, depth, K, pm, T0).confidence
+    conf = PoseRefiner.from_onnx(folder, config=RefinerConfig(network_below=0.0)).refine(rgb, depth, K, pm, T0).confidence
     dst = tmp_path / "calibrated"
     shutil.copytree(folder, dst)
     man = json.loads((dst / "manifest.json").read_text())
@@ -306,7 +306,7 @@ def test_a_two_level_pyramid_exports_and_refines(tmp_path, frame):
     torch.manual_seed(0)
     model = SCFlow2Lite(ModelConfig(corr_levels=2, test_iters=2))
     export_model(model, tmp_path, {"note": "test"})
-    ref = PoseRefiner.from_onnx(tmp_path)
+    ref = PoseRefiner.from_onnx(tmp_path, config=scflow2.RefinerConfig(network_below=0.0))
     assert "corr2" not in {i.name for i in ref.graphs.sessions["iteration"].get_inputs()}
     ex = example_inputs(model.cfg, batch=1)
     assert ref.graphs.encode(*(x.numpy() for x in ex["encoder"])).corr[2].shape == (1, 1, model.cfg.grid ** 2)

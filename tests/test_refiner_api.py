@@ -464,7 +464,7 @@ def test_guard_override_keeps_a_guarded_pose_the_depth_supports(frame):
     d = scflow2.default_model_dir()
 
     def run(override):
-        cfg = RefinerConfig(guard=GuardConfig(min_confidence=0.999, override_score=override))
+        cfg = RefinerConfig(guard=GuardConfig(min_confidence=0.999, override_score=override), network_below=0.0)
         return PoseRefiner.from_onnx(d, config=cfg).refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0)
 
     kept = run(0.4)
@@ -604,13 +604,13 @@ def test_network_below_runs_the_network_only_where_the_polished_input_scores_low
         return PoseRefiner.from_onnx(scflow2.default_model_dir(), config=RefinerConfig(**kw))
 
     names = lambda ref: [s.name for s in ref.stages(6, {})]
-    assert names(make())[:3] == ["network", "polish", "register"]
+    assert names(make(network_below=0.0))[:3] == ["network", "polish", "register"]
     fast = make(network_below=0.8)
     assert names(fast) == ["polish", "network", "polish", "register", "multistart", "turn", "relocate"]
     assert [s.name for s in next(s for s in fast.stages(6, {}) if isinstance(s, RelocateStage)).sub_stages] == \
         ["network", "polish", "register", "turn"]
     assert names(make(network_below=0.8, select_by_score=False)) == ["network"]
-    assert (make().lazy_crops, fast.lazy_crops, make(network_below=1.0).lazy_crops) == (False, True, False)
+    assert (make(network_below=0.0).lazy_crops, fast.lazy_crops, make(network_below=1.0).lazy_crops) == (False, True, False)
     for below, runs in ((between, False), (1.0, True)):
         built.clear(), shaded.clear()
         res = make(network_below=below).refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0)

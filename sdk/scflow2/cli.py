@@ -57,7 +57,9 @@ def _config(args):
     from . import RefinerConfig
 
     kw = {"relocate_below": 0.0} if getattr(args, "no_relocate", False) else {}
-    return RefinerConfig(network_below=getattr(args, "network_below", 0.0), **kw)
+    if getattr(args, "network_below", None) is not None:
+        kw["network_below"] = args.network_below
+    return RefinerConfig(**kw)
 
 
 def _model(args):
@@ -232,15 +234,17 @@ def _score(text: str) -> float:
 
 
 def _refine_args(p: argparse.ArgumentParser) -> None:
+    from .refine.config import RefinerConfig
+
     _model_args(p)
     p.add_argument("--no-relocate", action="store_true",
                    help="do not look for a lost object on the depth edges (RefinerConfig.relocate_below = 0): "
                         "saves ~3 refines' time for each estimate the refiner cannot place, e.g. a wrong detection")
-    p.add_argument("--network-below", type=_score, default=0.0,
+    p.add_argument("--network-below", type=_score, default=RefinerConfig().network_below,
                    help="polish the input first and run the network only where that scores below this "
-                        "(RefinerConfig.network_below; 0: always the network): 0.8 takes about a third of the median "
-                        "time for errors up to 10 deg / 10 mm, and loses up to 0.65 BOP AR at 10-20 deg / mm "
-                        "(benchmarks/DECISIONS.md)")
+                        "(RefinerConfig.network_below; 0: always the network, before any polish): the default "
+                        "halves the median time for errors up to 10 deg / 10 mm; 0.8 takes a third of it and "
+                        "loses up to 0.65 BOP AR at 10-20 deg / mm (benchmarks/DECISIONS.md)")
     p.add_argument("--exit-zero", action="store_true",
                    help=f"exit {EXIT_OK} even when some status is not ok (default: exit {EXIT_NOT_OK} then)")
 

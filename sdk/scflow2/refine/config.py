@@ -83,7 +83,8 @@ class RefinerConfig:
     rho: crop side / projected object extent; iterations: network iterations (None: the model's
     default); passes: network passes (each re-crops at the previous pass's pose); early_stop: end
     a pass once the network's update has converged (network.CONVERGED_MOVE);
-    select_by_score: False returns the network's guarded pose alone (no depth stages);
+    select_by_score: False returns the network's guarded pose alone (no depth stages, no gate:
+    the network always runs);
     polish: the depth polish; network_below: polish the input first and run the network only where
     that scores below this (without the polish: where the input scores below it; 0: the
     network for every object, before any polish; the rescues keep their own thresholds, so
@@ -106,7 +107,7 @@ class RefinerConfig:
     guard: GuardConfig = GuardConfig()
     selection: SelectionRule = SelectionRule()
     polish: bool = True
-    network_below: float = field(default=0.0, metadata=setting_range(0.0, 1.0, " (score; 0: the network always)"))
+    network_below: float = field(default=0.85, metadata=setting_range(0.0, 1.0, " (score; 0: the network always)"))
     register_below: float = field(default=0.6, metadata=setting_range(0.0, 1.0, " (score; 0: off)"))
     multistart_below: float = field(default=0.7, metadata=setting_range(0.0, 1.0, " (score; 0: off)"))
     multistart_max_confidence: float | None = field(default=None, metadata=setting_range(0.0, 1.0, optional=True))

@@ -130,12 +130,11 @@ class PoseRefiner:
         """The ordered stages of one refine call (n_iter network iterations)."""
         cfg, m = self.config, self.manifest
         net = Network(self.graphs, m, cfg, n_iter, timings)
-        gated = NetworkStage(net, below=cfg.network_below or None)
-        if not cfg.select_by_score:
-            return (gated,)
         core = (NetworkStage(net), PolishStage(cfg), RegisterStage(cfg))
+        if not cfg.select_by_score:  # the network's pose alone: no score gates it
+            return core[:1]
         # network_below: the input's polish decides whether the network runs (a re-located start, scoring low, needs no gate)
-        head = (InputPolishStage(cfg), gated) + core[1:] if cfg.network_below else core
+        head = (InputPolishStage(cfg), NetworkStage(net, below=cfg.network_below)) + core[1:] if cfg.network_below else core
         turn = (TurnStage(cfg),) if cfg.turn_below else ()
         rescues = ((MultiStartStage(net, self.judge, self.multistart_max_confidence),) if cfg.multistart_below else ()) + turn
         relocate = (RelocateStage(cfg, n_iter, core + turn, self.run_stages, m.crop_size, m.stride),) if cfg.relocate_below else ()
