@@ -81,7 +81,7 @@ def depth_floor(ds: BopDataset, images: Sequence[tuple[int, int]], models: BopMo
     target of that object, in evaluate_bop's order]}."""
     from scflow2 import PoseRefiner, RefinerConfig, SelectionRule, default_model_dir
 
-    cfg = RefinerConfig(iterations=0, register_below=0.0, selection=SelectionRule(margin=0.0, floor=0.0))
+    cfg = RefinerConfig(iterations=0, network_below=0.0, register_below=0.0, selection=SelectionRule(margin=0.0, floor=0.0))
     ref = PoseRefiner.from_onnx(model_dir if model_dir is not None else default_model_dir(), config=cfg)
     out: dict[tuple, list[float]] = defaultdict(list)
     for scene, im in sorted(set(images)):

@@ -203,10 +203,10 @@ def build_methods(names: Sequence[str], model_dir: str | Path | None = None, ite
             out[n] = initial_method
         elif n == "network":
             out[n] = Scflow2Method(model_dir, iterations, config=RefinerConfig(select_by_score=False))
-        elif n == "polish":  # depth polish of the initial pose only (no network, no NN-ICP rescue, no turn check)
-            out[n] = Scflow2Method(model_dir, iterations=0, config=RefinerConfig(register_below=0.0, turn_below=0.0))
+        elif n == "polish":  # the full depth polish of the initial pose only (no network, no NN-ICP rescue, no turn check)
+            out[n] = Scflow2Method(model_dir, iterations=0, config=RefinerConfig(network_below=0.0, register_below=0.0, turn_below=0.0))
         elif n == "polish+register":  # the refiner's classical stages alone: polish, the NN-ICP rescue, the turn check
-            out[n] = Scflow2Method(model_dir, iterations=0)
+            out[n] = Scflow2Method(model_dir, iterations=0, config=RefinerConfig(network_below=0.0))
         elif n == "scflow2-no-rescue":  # the default pipeline without the multi-start rescue and the turn check (hypotheses.py)
             out[n] = Scflow2Method(model_dir, iterations, config=RefinerConfig(multistart_below=0.0))
         elif n == "scflow2+mask":  # the default pipeline given the frame's ground-truth visible mask (refine(mask=))

@@ -212,9 +212,10 @@ def run_iteration_sweep(frames: Sequence[Frame], level: float = SWEEP_LEVEL, ite
                         progress: bool = True) -> dict:
     """AR and median time of scflow2 vs its iteration count, at one noise level (plus the
     'initial' row as iterations = 0)."""
-    from scflow2 import PoseRefiner, default_model_dir
+    from scflow2 import PoseRefiner, RefinerConfig, default_model_dir
 
-    refiner = PoseRefiner.from_onnx(Path(model_dir) if model_dir is not None else default_model_dir())
+    refiner = PoseRefiner.from_onnx(Path(model_dir) if model_dir is not None else default_model_dir(),
+                                    config=RefinerConfig(network_below=0.0))  # the network on every call: a row per count
     methods: dict[str, Method] = {"initial": initial_method}
     for k in iterations:
         methods[f"scflow2 x{k}"] = Scflow2Method(model_dir, k, refiner=refiner)
