@@ -584,7 +584,7 @@ def test_network_below_runs_the_network_only_where_the_polished_input_scores_low
     """network_below: the input is given its own (cheaper) polish first and the network runs only
     where that scores below it (a value between the input's score and its polish's skips it); a call
     without the network builds no network inputs and no full crop render. 0: the network for
-    every object, first. A re-located start runs the stages ungated."""
+    every object, first (the default: 0.85). A re-located start runs the stages ungated."""
     from scflow2.demo import pose_errors
     from scflow2.geometry import perturb_pose
     from scflow2.refine import context
@@ -605,11 +605,13 @@ def test_network_below_runs_the_network_only_where_the_polished_input_scores_low
 
     names = lambda ref: [s.name for s in ref.stages(6, {})]
     assert names(make(network_below=0.0))[:3] == ["network", "polish", "register"]
+    assert names(make())[:2] == ["polish", "network"] and make().config.network_below == 0.85
     fast = make(network_below=0.8)
     assert names(fast) == ["polish", "network", "polish", "register", "multistart", "turn", "relocate"]
     assert [s.name for s in next(s for s in fast.stages(6, {}) if isinstance(s, RelocateStage)).sub_stages] == \
         ["network", "polish", "register", "turn"]
     assert names(make(network_below=0.8, select_by_score=False)) == ["network"]
+    assert make(select_by_score=False).stages(6, {})[0].below is None  # the network's pose alone: never gated
     assert (make(network_below=0.0).lazy_crops, fast.lazy_crops, make(network_below=1.0).lazy_crops) == (False, True, False)
     for below, runs in ((between, False), (1.0, True)):
         built.clear(), shaded.clear()
