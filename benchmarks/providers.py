@@ -5,7 +5,7 @@ before it is timed), so that their times compare within the run.
     python benchmarks/providers.py CPUExecutionProvider OpenVINOExecutionProvider [--n 12] [--seed 1]
 
 Cases: the noise sweep's frames of SEED at L5 and L20 and their paper-jitter starts (`bench_noise`),
-N frames each, novel meshes of the validation zoo, the bundled model, default RefinerConfig. Per group:
+N frames each, novel meshes of the validation zoo, the bundled model, default RefinerConfig but the network on every call (network_below=0). Per group:
 the median refine, encoder and iteration times of each provider and its median per-case ratio to the
 first, ADD < 0.1 d, and the largest difference of its returned poses from the first provider's.
 A provider is only listed by onnxruntime when its build has it (onnxruntime-openvino, onnxruntime-gpu).
@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from scflow2 import PoseRefiner, default_model_dir
+from scflow2 import PoseRefiner, RefinerConfig, default_model_dir
 from scflow2.metrics import add
 from scflow2_training.bench.frames import make_frames, zoo_sources
 from scflow2_training.bench.latency import PAPER, build_cases
@@ -32,7 +32,8 @@ def main(argv=None) -> None:
     args = p.parse_args(argv)
     frames = make_frames(zoo_sources(registry_cache=None), args.n, seed=args.seed, progress=False)
     cases = [(c.label, c.frame, c.T0) for c in build_cases(frames, (5, 20), args.n, args.n, args.seed)]
-    refiners = {name: PoseRefiner.from_onnx(default_model_dir(), providers=[name]) for name in args.providers}
+    cfg = RefinerConfig(network_below=0.0)  # the network on every call: its graphs are what the providers run
+    refiners = {name: PoseRefiner.from_onnx(default_model_dir(), providers=[name], config=cfg) for name in args.providers}
     names, ref = list(refiners), args.providers[0]
     rows = []  # (group, {provider: (total ms, encoder ms, iterations ms, ADD / d, pose)})
     for k, (group, f, T0) in enumerate(cases):

@@ -24,6 +24,14 @@ def refiner():
 
 
 @pytest.fixture(scope="session")
+def network_refiner():
+    """The bundled default model with the network on every call (network_below=0)."""
+    import scflow2
+
+    return scflow2.PoseRefiner.from_onnx(scflow2.default_model_dir(), config=scflow2.RefinerConfig(network_below=0.0))
+
+
+@pytest.fixture(scope="session")
 def frame():
     """The bundled demo frame (scflow2.demo.sample_frame(0))."""
     from scflow2.demo import sample_frame

@@ -94,7 +94,7 @@ def test_refine_loop_matches_torch(exported, frame):
 def test_refine_many_equals_single_calls(exported, frame):
     _, folder = exported
     rgb, depth, K, pm, T = frame
-    ref = PoseRefiner.from_onnx(folder)
+    ref = PoseRefiner.from_onnx(folder, config=scflow2.RefinerConfig(network_below=0.0))
     rng = np.random.default_rng(5)
     P0s = [perturb_pose(T, 5 * (i + 1), 0.005 * (i + 1), rng) for i in range(3)]
     many = ref.refine_many(rgb, depth, K, [pm] * 3, P0s, iterations=4)
@@ -239,8 +239,8 @@ def test_model_without_confidence_output_still_loads(exported, frame, tmp_path):
     man["graphs"]["iteration"]["sha256"] = hashlib.sha256((dst / "iteration.onnx").read_bytes()).hexdigest()
     (dst / "manifest.json").write_text(json.dumps(man))
     rgb, depth, K, pm, T = frame
-    res = PoseRefiner.from_onnx(dst).refine(rgb, depth, K, pm, T)
-    assert res.confidence is None and res.status.value == "ok"
+    res = PoseRefiner.from_onnx(dst, config=scflow2.RefinerConfig(network_below=0.0)).refine(rgb, depth, K, pm, T)
+    assert res.confidence is None and res.status.value == "ok" and "network" in res.timings_ms
 
 
 def test_bad_provider_and_missing_folder(exported, tmp_path):

@@ -518,7 +518,8 @@ def test_polish_tolerance_lets_the_polish_replace_the_network_pose(frame):
     from scflow2.geometry import perturb_pose
 
     d = scflow2.default_model_dir()
-    make = lambda tol: PoseRefiner.from_onnx(d, config=RefinerConfig(selection=SelectionRule(tolerance=tol), register_below=0.0))  # noqa: E731
+    make = lambda tol: PoseRefiner.from_onnx(d, config=RefinerConfig(selection=SelectionRule(tolerance=tol), register_below=0.0,  # noqa: E731
+                                                                      network_below=0.0))
     always, strict = make(1.0), make(0.0)
     for seed in range(4):
         T0 = perturb_pose(frame.T_init, 15.0, 0.015, np.random.default_rng(seed))
@@ -613,6 +614,7 @@ def test_network_below_runs_the_network_only_where_the_polished_input_scores_low
     assert names(make(network_below=0.8, select_by_score=False)) == ["network"]
     assert make(select_by_score=False).stages(6, {})[0].below is None  # the network's pose alone: never gated
     assert (make(network_below=0.0).lazy_crops, fast.lazy_crops, make(network_below=1.0).lazy_crops) == (False, True, False)
+    assert not make(select_by_score=False).lazy_crops  # (the network always runs there)
     for below, runs in ((between, False), (1.0, True)):
         built.clear(), shaded.clear()
         res = make(network_below=below).refine(frame.rgb, frame.depth, frame.K, frame.mesh, T0)

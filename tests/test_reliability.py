@@ -155,13 +155,15 @@ def test_cases_were_tried():
     assert len(tried) >= 6
 
 
-def test_same_input_gives_bit_identical_output(refiner, frame):
+def test_same_input_gives_bit_identical_output(network_refiner, frame):
+    refiner = network_refiner
     a = refiner.refine(frame.rgb, frame.depth, frame.K, frame.mesh, frame.T_init)
     b = refiner.refine(frame.rgb, frame.depth, frame.K, frame.mesh, frame.T_init)
-    assert np.array_equal(a.pose, b.pose)
+    assert np.array_equal(a.pose, b.pose) and "network" in a.timings_ms
 
 
-def test_threads_give_sequential_results(refiner, frame):
+def test_threads_give_sequential_results(network_refiner, frame):
+    refiner = network_refiner
     calls = int(os.environ.get("SCFLOW2_THREAD_CALLS", "40"))
     inits = [perturb_pose(frame.T_gt, 3 + i % 7, 0.003 + 0.001 * (i % 5), np.random.default_rng(i)) for i in range(calls)]
     want = [refiner.refine(frame.rgb, frame.depth, frame.K, frame.mesh, P, iterations=2).pose for P in inits]
@@ -193,7 +195,8 @@ def _rss_mb() -> float:
     return float("nan")
 
 
-def test_memory_stays_flat(refiner, frame):
+def test_memory_stays_flat(network_refiner, frame):
+    refiner = network_refiner
     calls = int(os.environ.get("SCFLOW2_MEMORY_CALLS", "150"))
     for _ in range(20):  # warm-up: arenas, caches
         refiner.refine(frame.rgb, frame.depth, frame.K, frame.mesh, frame.T_init, iterations=1)

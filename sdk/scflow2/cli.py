@@ -243,7 +243,7 @@ def _refine_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--network-below", type=_score, default=RefinerConfig().network_below,
                    help="polish the input first and run the network only where that scores below this "
                         "(RefinerConfig.network_below; 0: always the network, before any polish): 0.8 takes about a "
-                        "third of the median time for errors up to 10 deg / 10 mm, and loses up to 0.65 BOP AR at "
+                        "third of 0's median time for errors up to 10 deg / 10 mm, and loses up to 0.65 BOP AR at "
                         "10-20 deg / mm (benchmarks/DECISIONS.md)")
     p.add_argument("--exit-zero", action="store_true",
                    help=f"exit {EXIT_OK} even when some status is not ok (default: exit {EXIT_NOT_OK} then)")
