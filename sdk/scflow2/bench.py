@@ -95,7 +95,8 @@ def bench_refine(model_dir=None, repeats: int = 20, iterations: int | None = Non
     f = sample_frame(0)
     manifest = load_manifest(folder)
     graphs = Graphs(folder, manifest, threads=threads, opt_level=levels[level])
-    ref = PoseRefiner(folder, graphs, manifest, RefinerConfig(network_below=0.0))  # the network on every call: it is what the settings change
+    # the network on every call: it is what the settings change
+    ref = PoseRefiner(folder, graphs, manifest, RefinerConfig(network_below=0.0))
     ref.refine(f.rgb, f.depth, f.K, f.mesh, f.T_init, iterations=iterations)  # warm-up
     runs = [ref.refine(f.rgb, f.depth, f.K, f.mesh, f.T_init, iterations=iterations).timings_ms for _ in range(repeats)]
     out = {"setting": setting, "threads": graphs.threads, "iterations": iterations,

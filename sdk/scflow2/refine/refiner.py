@@ -94,7 +94,8 @@ class PoseRefiner:
         ms = config.multistart_max_confidence  # likewise the multi-start's confidence gate
         self.multistart_max_confidence = ms if ms is not None else manifest.multistart_max_confidence
         self.guard = g if config.select_by_score else replace(g, override_score=None)  # network only: no depth override
-        self.lazy_crops = config.select_by_score and 0 < config.network_below < 1  # a crop's full render only when read: the network may not run
+        # a crop's full render only when read: the network may not run
+        self.lazy_crops = config.select_by_score and 0 < config.network_below < 1
 
     @classmethod
     def from_onnx(cls, folder, providers=None, threads: int | None = None, config: RefinerConfig = RefinerConfig()):
