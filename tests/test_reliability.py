@@ -156,24 +156,22 @@ def test_cases_were_tried():
 
 
 def test_same_input_gives_bit_identical_output(network_refiner, frame):
-    refiner = network_refiner
-    a = refiner.refine(frame.rgb, frame.depth, frame.K, frame.mesh, frame.T_init)
-    b = refiner.refine(frame.rgb, frame.depth, frame.K, frame.mesh, frame.T_init)
+    a = network_refiner.refine(frame.rgb, frame.depth, frame.K, frame.mesh, frame.T_init)
+    b = network_refiner.refine(frame.rgb, frame.depth, frame.K, frame.mesh, frame.T_init)
     assert np.array_equal(a.pose, b.pose) and "network" in a.timings_ms
 
 
 def test_threads_give_sequential_results(network_refiner, frame):
-    refiner = network_refiner
     calls = int(os.environ.get("SCFLOW2_THREAD_CALLS", "40"))
     inits = [perturb_pose(frame.T_gt, 3 + i % 7, 0.003 + 0.001 * (i % 5), np.random.default_rng(i)) for i in range(calls)]
-    want = [refiner.refine(frame.rgb, frame.depth, frame.K, frame.mesh, P, iterations=2).pose for P in inits]
+    want = [network_refiner.refine(frame.rgb, frame.depth, frame.K, frame.mesh, P, iterations=2).pose for P in inits]
     got = [None] * calls
     errors = []
 
     def work(idx):
         try:
             for i in idx:
-                got[i] = refiner.refine(frame.rgb, frame.depth, frame.K, frame.mesh, inits[i], iterations=2).pose
+                got[i] = network_refiner.refine(frame.rgb, frame.depth, frame.K, frame.mesh, inits[i], iterations=2).pose
         except Exception as exc:  # pragma: no cover - reported below
             errors.append(exc)
 
@@ -196,13 +194,12 @@ def _rss_mb() -> float:
 
 
 def test_memory_stays_flat(network_refiner, frame):
-    refiner = network_refiner
     calls = int(os.environ.get("SCFLOW2_MEMORY_CALLS", "150"))
     for _ in range(20):  # warm-up: arenas, caches
-        refiner.refine(frame.rgb, frame.depth, frame.K, frame.mesh, frame.T_init, iterations=1)
+        network_refiner.refine(frame.rgb, frame.depth, frame.K, frame.mesh, frame.T_init, iterations=1)
     before = _rss_mb()
     for i in range(calls):
-        refiner.refine(frame.rgb, frame.depth, frame.K, frame.mesh, frame.T_init, iterations=1)
+        network_refiner.refine(frame.rgb, frame.depth, frame.K, frame.mesh, frame.T_init, iterations=1)
     grown = _rss_mb() - before
     print(f"\nRSS grew {grown:.1f} MB over {calls} calls")
     assert grown < 50 * calls / 2000 + 15
