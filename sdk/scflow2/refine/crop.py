@@ -86,7 +86,7 @@ def warp_rgb(rgb: np.ndarray, box: CropBox) -> np.ndarray:
 
 def warp_depth(depth: np.ndarray, box: CropBox) -> np.ndarray:
     """depth: (H, W) float32 metres -> (S, S) float32, nearest neighbour, 0 outside."""
-    return _warp(depth.astype(np.float32), box, cv2.INTER_NEAREST, 0)
+    return _warp(np.asarray(depth, np.float32), box, cv2.INTER_NEAREST, 0)
 
 
 def warp_mask(mask: np.ndarray, box: CropBox) -> np.ndarray:

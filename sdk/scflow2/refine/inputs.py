@@ -40,9 +40,12 @@ def xyz_map(depth: np.ndarray, K: np.ndarray, t0: np.ndarray, radius_m: float) -
     """depth: (S, S) metres; K: (3, 3) crop intrinsics; t0: (3,) metres -> (4, S, S) float32
     [(XYZ - t0) / radius, valid]."""
     valid = depth > 0
-    xyz = (depth_to_xyz(depth, K) - t0) / radius_m
-    xyz = np.where(valid[..., None], xyz, 0.0)
-    return np.concatenate([xyz, valid[..., None]], -1).transpose(2, 0, 1).astype(np.float32)
+    xyz = depth_to_xyz(depth, K)
+    out = np.empty((4,) + valid.shape, np.float32)
+    for c in range(3):  # channel by channel: the float64 values of the whole-map form, written once
+        out[c] = np.where(valid, (xyz[..., c] - t0[c]) / radius_m, 0.0)
+    out[3] = valid
+    return out
 
 
 def input_mask(ren_mask: np.ndarray) -> np.ndarray:
@@ -64,10 +67,10 @@ def crop_inputs(
     ren_depth: (S, S) metres; ren_mask: (S, S) bool; K_crop: (3, 3); t0: (3,) initial
     translation; radius_m: object radius -> CropInputs."""
     keep = input_mask(ren_mask)
-    rgb = np.where(keep[..., None], real_rgb.astype(np.float32) / 255.0, 0.0)
+    rgb = np.where(keep, real_rgb.transpose(2, 0, 1).astype(np.float32) / 255.0, np.float32(0.0))
     depth = np.where(keep, real_depth, 0.0).astype(np.float32)
     return CropInputs(
-        real_rgb=rgb.transpose(2, 0, 1).astype(np.float32),
+        real_rgb=rgb,
         real_xyz=xyz_map(depth, K_crop, t0, radius_m),
         ren_rgb=np.asarray(ren_rgb, np.float32).transpose(2, 0, 1),
         ren_xyz=xyz_map(np.where(ren_mask, ren_depth, 0.0), K_crop, t0, radius_m),

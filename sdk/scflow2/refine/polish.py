@@ -55,7 +55,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..geometry.camera import depth_to_xyz, project
-from ..geometry.se3 import se3_act, se3_exp
+from ..geometry.se3 import se3_exp
 from ..render import PreparedMesh, RenderResult, render_strided
 
 MAX_STEPS = 20
@@ -174,11 +174,12 @@ def _render_model(mesh: PreparedMesh, K_crop: np.ndarray, T: np.ndarray, shape: 
 
 def box_motion(mesh: PreparedMesh, K: np.ndarray, T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
     """Max bounding-box corner displacement between two poses: (metres, pixels)."""
-    a, b = se3_act(T_a, mesh.bbox_corners), se3_act(T_b, mesh.bbox_corners)
-    d_m = float(np.linalg.norm(a - b, axis=1).max())
+    c = mesh.bbox_corners
+    a, b = c @ T_a[:3, :3].T + T_a[:3, 3], c @ T_b[:3, :3].T + T_b[:3, 3]
+    d_m = float(np.sqrt(((a - b) ** 2).sum(1)).max())
     if min(a[:, 2].min(), b[:, 2].min()) <= 1e-6:
         return d_m, np.inf
-    return d_m, float(np.linalg.norm(project(K, a) - project(K, b), axis=1).max())
+    return d_m, float(np.sqrt(((project(K, a) - project(K, b)) ** 2).sum(1)).max())
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -216,10 +217,11 @@ def _associate(model: _Model, T: np.ndarray, K: np.ndarray, obs: _Observed, gate
     uvw = model.pts_obj @ (K @ R).T + K @ t  # K (R p + t); its Z is the camera depth
     z = uvw[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
-        uv = np.rint(uvw[:, :2] / z[:, None])
-    ok = (z > 1e-6) & (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
-    idx = np.nonzero(ok)[0]
-    u, v = uv[idx].astype(np.int64).T
+        uf = np.rint(uvw[:, 0] / z)
+        vf = np.rint(uvw[:, 1] / z)
+    ok = (z > 1e-6) & (uf >= 0) & (uf < w) & (vf >= 0) & (vf < h)
+    idx = np.flatnonzero(ok)
+    u, v = uf.take(idx).astype(np.int64), vf.take(idx).astype(np.int64)
     if search_px > 0 and len(idx):  # the observed point nearest in 3-D within the window
         r = int(search_px)
         du, dv = np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1))
@@ -231,16 +233,16 @@ def _associate(model: _Model, T: np.ndarray, K: np.ndarray, obs: _Observed, gate
         best = np.argmin(dist, 1)
         u, v = uu[np.arange(len(u)), best], vv[np.arange(len(v)), best]
     flat = v * w + u
-    z_obs = obs.z[flat]
-    good = (z_obs > 0) & model.keep[flat] & (np.abs(z_obs - z[idx]) < gate)
-    return idx[good], (obs.xyz[flat[good]] - t) @ R
+    z_obs = obs.z.take(flat)
+    good = (z_obs > 0) & model.keep.take(flat) & (np.abs(z_obs - z.take(idx)) < gate)
+    return idx[good], (obs.xyz.take(flat[good], 0) - t) @ R
 
 
 def _residuals(model: _Model, idx: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """-> (point-to-plane residuals n . (p - y) (object frame: equal to the camera frame's),
     the Jacobian rows of those points)."""
-    J = model.J[idx]
-    return model.n_dot_p[idx] - np.einsum("ij,ij->i", J[:, :3], y), J
+    J = model.J.take(idx, 0)
+    return model.n_dot_p.take(idx) - np.einsum("ij,ij->i", J[:, :3], y), J
 
 
 def _median(x: np.ndarray) -> float:

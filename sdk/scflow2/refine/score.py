@@ -91,7 +91,7 @@ def pose_score(
     stride)`), else it is rendered here -> ScoreResult."""
     tol = float(tol_m) if tol_m is not None else default_tol_m(mesh)
     s = max(int(stride), 1)
-    depth = np.asarray(depth_crop, np.float64)[::s, ::s]
+    depth = np.asarray(depth_crop)[::s, ::s].astype(np.float64)
     depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0)
     h, w = depth.shape
     T = np.asarray(T_cam_obj, np.float64)

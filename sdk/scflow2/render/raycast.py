@@ -12,14 +12,13 @@ the light direction l given in the camera frame (pointing from the surface to th
 
 from __future__ import annotations
 
+import math
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Sequence
 
 import numpy as np
 
-from ..geometry.camera import project
-from ..geometry.se3 import se3_act
 from ..validate import check_image_size, check_K, check_pose
 from .mesh import Appearance, PreparedMesh, as_prepared
 
@@ -55,35 +54,37 @@ class RenderResult:
     instance: np.ndarray = field(repr=False)
 
 
-def _sphere_window(K: np.ndarray, c: np.ndarray, r: float):
+def _sphere_window(K: np.ndarray, c, r: float):
     """Pixel box (u0, u1, v0, v1) (float) bounding the projection of a sphere (centre c,
     camera frame, radius r; needs c_z > r): per axis, the two tangent planes through the camera
     centre, x = (X Z +- r sqrt(X^2 + Z^2 - r^2)) / (Z^2 - r^2). K has no skew (check_K)."""
     X, Y, Z = c
     d = Z * Z - r * r
-    ax = np.sqrt(max(X * X + Z * Z - r * r, 0.0))
-    ay = np.sqrt(max(Y * Y + Z * Z - r * r, 0.0))
-    xs = np.array([X * Z - r * ax, X * Z + r * ax]) / d
-    ys = np.array([Y * Z - r * ay, Y * Z + r * ay]) / d
-    return K[0, 0] * xs[0] + K[0, 2], K[0, 0] * xs[1] + K[0, 2], K[1, 1] * ys[0] + K[1, 2], K[1, 1] * ys[1] + K[1, 2]
+    ax = math.sqrt(max(X * X + Z * Z - r * r, 0.0))
+    ay = math.sqrt(max(Y * Y + Z * Z - r * r, 0.0))
+    fx, cx, fy, cy = K[0, 0], K[0, 2], K[1, 1], K[1, 2]
+    return (fx * ((X * Z - r * ax) / d) + cx, fx * ((X * Z + r * ax) / d) + cx,
+            fy * ((Y * Z - r * ay) / d) + cy, fy * ((Y * Z + r * ay) / d) + cy)
 
 
 def _ray_window(mesh: PreparedMesh, K: np.ndarray, T_cam_obj: np.ndarray, h: int, w: int):
     """Pixel rectangle (u0, u1, v0, v1) that can contain the mesh: the projected bounding box
     corners, intersected with the projected bounding sphere (tighter for round or rotated
     shapes); the whole image when the box straddles the camera plane."""
-    corners = se3_act(T_cam_obj, mesh.bbox_corners)
-    if np.any(corners[:, 2] <= 1e-6):
+    R, t = T_cam_obj[:3, :3], T_cam_obj[:3, 3]
+    corners = mesh.bbox_corners @ R.T + t
+    if corners[:, 2].min() <= 1e-6:
         return 0, w, 0, h
-    uv = project(K, corners)
-    lo, hi = uv.min(0), uv.max(0)
+    uvw = corners @ K.T
+    u, v = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
+    lo_u, hi_u, lo_v, hi_v = float(u.min()), float(u.max()), float(v.min()), float(v.max())
     centre, radius = mesh.bounding_sphere
-    c = T_cam_obj[:3, :3] @ centre + T_cam_obj[:3, 3]
+    c = (R @ centre + t).tolist()
     if c[2] > radius * 1.001:
         su0, su1, sv0, sv1 = _sphere_window(K, c, radius)
-        lo, hi = np.maximum(lo, [su0, sv0]), np.minimum(hi, [su1, sv1])
-    u0, v0 = np.floor(lo - 1).astype(int)
-    u1, v1 = np.ceil(hi + 2).astype(int)
+        lo_u, hi_u, lo_v, hi_v = max(lo_u, su0), min(hi_u, su1), max(lo_v, sv0), min(hi_v, sv1)
+    u0, v0 = math.floor(lo_u - 1), math.floor(lo_v - 1)
+    u1, v1 = math.ceil(hi_u + 2), math.ceil(hi_v + 2)
     return max(u0, 0), min(u1, w), max(v0, 0), min(v1, h)
 
 
@@ -116,21 +117,24 @@ def _cast(scene, origins: np.ndarray, dirs: np.ndarray) -> dict[str, np.ndarray]
 
 
 def _intersect(mesh: PreparedMesh, T_cam_obj: np.ndarray, rays_cam: np.ndarray):
-    """rays_cam: (N, 3) directions -> (hit index (M,), t (M,), face (M,), bary (M, 2),
-    x_obj (M, 3), d_obj (M, 3), unit normal_obj (M, 3)). t is the ray parameter (camera Z, metres)."""
+    """rays_cam: (N, 3) directions -> (hit index (M,), t (M,), face (M,), uv (M, 2) float32
+    barycentrics of the hit face's second and third vertex, x_obj (M, 3), d_obj (M, 3), unit
+    normal_obj (M, 3)). t is the ray parameter (camera Z, metres)."""
     R, t = T_cam_obj[:3, :3], T_cam_obj[:3, 3]
     origin = -R.T @ t
     dirs = rays_cam @ R  # R^T d for row vectors
     wrap = mesh.embree
     o_scaled = ((origin - wrap.origin) * wrap.scale).astype(np.float32)
-    out = _cast(wrap.scene, np.broadcast_to(o_scaled, dirs.shape).copy(), dirs.astype(np.float32))
-    hit = np.nonzero(out["primID"] >= 0)[0]
-    tt = out["tfar"][hit].astype(np.float64) / wrap.scale
-    d = dirs[hit]
-    bary = np.stack([out["u"][hit], out["v"][hit]], 1).astype(np.float64)
-    ng = out["Ng"][hit].astype(np.float64)  # geometric normal (scaling is uniform: direction kept)
+    origins = np.empty((len(dirs), 3), np.float32)
+    origins[:] = o_scaled
+    out = _cast(wrap.scene, origins, dirs.astype(np.float32))
+    hit = np.flatnonzero(out["primID"] >= 0)
+    tt = out["tfar"].take(hit).astype(np.float64) / wrap.scale
+    d = dirs.take(hit, 0)
+    ng = out["Ng"].take(hit, 0).astype(np.float64)  # geometric normal (scaling is uniform: direction kept)
     ng /= np.sqrt(np.maximum(np.einsum("ij,ij->i", ng, ng), 1e-300))[:, None]
-    return hit, tt, out["primID"][hit].astype(np.int64), bary, origin + tt[:, None] * d, d, ng
+    uv = np.stack([out["u"].take(hit), out["v"].take(hit)], 1)
+    return hit, tt, out["primID"].take(hit).astype(np.int64), uv, origin + tt[:, None] * d, d, ng
 
 
 def _albedo(app: Appearance, mesh: PreparedMesh, face, bary, x_obj, n_obj) -> np.ndarray:
@@ -139,6 +143,7 @@ def _albedo(app: Appearance, mesh: PreparedMesh, face, bary, x_obj, n_obj) -> np
         return np.clip(app.albedo_fn(x_obj, n_obj), 0, 1)
     if app.texture is None and app.vertex_colors is None:
         return np.broadcast_to(np.asarray(app.color, np.float64), (len(face), 3))
+    bary = bary.astype(np.float64)
     w = np.stack([1 - bary[:, 0] - bary[:, 1], bary[:, 0], bary[:, 1]], 1)[..., None]
     tri = mesh.faces[face]
     if app.texture is not None and app.uv is not None:
@@ -218,7 +223,7 @@ def render_scene(
             z = depth.ravel()[flat]
             nearer = (z == 0) | (t < z)
             flat, t, face, bary, x_obj, d_obj, n_obj = (a[nearer] for a in (flat, t, face, bary, x_obj, d_obj, n_obj))
-        n_obj = np.where((np.einsum("ij,ij->i", n_obj, d_obj) > 0)[:, None], -n_obj, n_obj)
+        n_obj[np.einsum("ij,ij->i", n_obj, d_obj) > 0] *= -1.0  # facing the camera
         n_cam = n_obj @ T_cam_obj[:3, :3].T
         depth.ravel()[flat] = t
         face_id.ravel()[flat] = face
