@@ -12,6 +12,7 @@ from .geometry.se3 import nearest_rotation
 
 ROTATION_TOL = 1e-3  # poses from files are rigid only to their text or float32 precision (5 digits: ~1e-5)
 ROTATION_EXACT = 1e-12  # rigid to float64 rounding: returned unchanged
+_EYE3 = np.eye(3)
 MIN_DEPTH_M = 0.01  # an object closer than 1 cm to the camera centre is rejected
 MIN_MEDIAN_DEPTH_M = 0.05  # a depth image whose median valid depth is below 5 cm is mis-scaled
 
@@ -56,12 +57,15 @@ def check_pose(T, name: str = "pose") -> np.ndarray:
     if not np.issubdtype(T.dtype, np.number):
         raise InputError(f"{name} must be numeric, got dtype {T.dtype}.")
     T = T.astype(np.float64)  # a copy: the caller's array is never changed
-    if not np.all(np.isfinite(T)):
+    if not np.isfinite(T).all():
         raise InputError(f"{name} contains NaN or inf; pass a finite rigid transform.")
-    if np.abs(T[3] - (0.0, 0.0, 0.0, 1.0)).max() > 1e-5:
-        raise InputError(f"{name} must have last row [0, 0, 0, 1], got {T[3].tolist()}.")
+    last = T[3].tolist()
+    if max(abs(last[0]), abs(last[1]), abs(last[2]), abs(last[3] - 1.0)) > 1e-5:
+        raise InputError(f"{name} must have last row [0, 0, 0, 1], got {last}.")
     R = T[:3, :3]
-    err, det = rotation_deviation(T), float(np.linalg.det(R))
+    err = float(np.abs(R.T @ R - _EYE3).max())  # rotation_deviation, without its checks (it runs per render)
+    (a, b, c), (d, e, f), (g, h, i) = R.tolist()
+    det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
     if err > ROTATION_TOL:
         raise InputError(
             f"{name} is not rigid: R^T R deviates from I by {err:.2e} (accepted up to {ROTATION_TOL:g}, "

@@ -116,10 +116,10 @@ def _cast(scene, origins: np.ndarray, dirs: np.ndarray) -> dict[str, np.ndarray]
     return {k: np.concatenate([r[k] for r in results]) for k in ("primID", "tfar", "u", "v", "Ng")}
 
 
-def _intersect(mesh: PreparedMesh, T_cam_obj: np.ndarray, rays_cam: np.ndarray):
+def _intersect(mesh: PreparedMesh, T_cam_obj: np.ndarray, rays_cam: np.ndarray, need_uv: bool = True):
     """rays_cam: (N, 3) directions -> (hit index (M,), t (M,), face (M,), uv (M, 2) float32
-    barycentrics of the hit face's second and third vertex, x_obj (M, 3), d_obj (M, 3), unit
-    normal_obj (M, 3)). t is the ray parameter (camera Z, metres)."""
+    barycentrics of the hit face's second and third vertex (None unless need_uv), x_obj (M, 3),
+    d_obj (M, 3), unit normal_obj (M, 3)). t is the ray parameter (camera Z, metres)."""
     R, t = T_cam_obj[:3, :3], T_cam_obj[:3, 3]
     origin = -R.T @ t
     dirs = rays_cam @ R  # R^T d for row vectors
@@ -133,7 +133,7 @@ def _intersect(mesh: PreparedMesh, T_cam_obj: np.ndarray, rays_cam: np.ndarray):
     d = dirs.take(hit, 0)
     ng = out["Ng"].take(hit, 0).astype(np.float64)  # geometric normal (scaling is uniform: direction kept)
     ng /= np.sqrt(np.maximum(np.einsum("ij,ij->i", ng, ng), 1e-300))[:, None]
-    uv = np.stack([out["u"].take(hit), out["v"].take(hit)], 1)
+    uv = np.stack([out["u"].take(hit), out["v"].take(hit)], 1) if need_uv else None
     return hit, tt, out["primID"].take(hit).astype(np.int64), uv, origin + tt[:, None] * d, d, ng
 
 
@@ -216,13 +216,14 @@ def render_scene(
         if u1 <= u0 or v1 <= v0:
             continue
         sub = _window_rays(K, u0, u1, v0, v1)
-        hit, t, face, bary, x_obj, d_obj, n_obj = _intersect(mesh, T_cam_obj, sub)
+        hit, t, face, bary, x_obj, d_obj, n_obj = _intersect(mesh, T_cam_obj, sub, shade)
         rows, cols = np.divmod(hit, u1 - u0)
         flat = (rows + v0) * w + cols + u0
         if k > 0:  # several meshes: keep the nearest hit per pixel
             z = depth.ravel()[flat]
             nearer = (z == 0) | (t < z)
-            flat, t, face, bary, x_obj, d_obj, n_obj = (a[nearer] for a in (flat, t, face, bary, x_obj, d_obj, n_obj))
+            flat, t, face, bary, x_obj, d_obj, n_obj = (None if a is None else a[nearer]
+                                                        for a in (flat, t, face, bary, x_obj, d_obj, n_obj))
         n_obj[np.einsum("ij,ij->i", n_obj, d_obj) > 0] *= -1.0  # facing the camera
         n_cam = n_obj @ T_cam_obj[:3, :3].T
         depth.ravel()[flat] = t
