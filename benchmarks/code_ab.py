@@ -1,64 +1,103 @@
-"""Time the SDK of two revisions on the same refines, for changes that should only make it faster:
-a process per revision, alternating (BASE, HEAD, BASE, HEAD, ...), so that the machine's drift falls on
-both; each case's time is its best over the rounds. It also checks that both return the same poses.
+"""Time the SDK of another revision against the working tree's on the same refines, in one process:
+BASE_REV's `sdk/scflow2` is unpacked as the package `scflow2_base` (the SDK's own imports are relative),
+both refiners share onnxruntime's thread pool, and each case is refined by both in turn, the order
+alternating, so that the machine's drift falls on both alike. For changes that should only make the
+SDK faster: it also says whether both return the same poses.
 
-    python benchmarks/code_ab.py BASE_REV [--rounds 4] [--n 12] [--reps 2] [--seed 1] [--out FILE.md]
+    python benchmarks/code_ab.py BASE_REV [--n 12] [--reps 3] [--seed 1] [--out FILE.md]
 
-BASE_REV is checked out into a temporary git worktree, and its `sdk/` is put first on the child's
-PYTHONPATH (the data engine, the benchmark code and the bundled model are the working tree's; the
-model folder must be the same in both). Cases: bench.latency's, N frames a level at L5 / L10 / L20 and
-N paper-jitter starts (procedural meshes of the validation zoo), each refined once before it is timed,
-then REPS times (best kept). Per group: the median refine of each revision, the ratio of the medians
-and the median of the per-case ratios (HEAD / BASE).
+Cases: bench.latency's, N frames a level at L5 / L10 / L20 and N paper-jitter starts (procedural
+meshes of the validation zoo; the bundled model of the working tree for both), each refined once by
+both before it is timed, then REPS times by each (best kept). Per group: the median refine of each,
+the ratio of the medians and the per-case ratios (HEAD / BASE).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
-import os
+import importlib
+import io
 import subprocess
 import sys
+import tarfile
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
+from scflow2 import PoseRefiner, default_model_dir
+from scflow2_training.bench.frames import make_frames, zoo_sources
+from scflow2_training.bench.latency import build_cases
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def child(out: str, n: int, reps: int, seed: int) -> None:
-    """Refine the cases with the scflow2 on the path; write [(group, best ms, pose)] to out."""
-    from scflow2 import PoseRefiner, default_model_dir
-    from scflow2_training.bench.frames import make_frames, zoo_sources
-    from scflow2_training.bench.latency import build_cases, warm_up
-
-    refiner = PoseRefiner.from_onnx(default_model_dir())
-    frames = make_frames(zoo_sources(registry_cache=None), n, seed, False)
-    cases = build_cases(frames, [5, 10, 20], n, n, seed)
-    warm_up(refiner, frames, seed)
-    rows = []
-    for c in cases:
-        refiner.refine(c.frame.rgb, c.frame.depth, c.frame.K, c.frame.mesh, c.T0)
-        best = np.inf
-        for _ in range(reps):
-            t0 = time.perf_counter()
-            res = refiner.refine(c.frame.rgb, c.frame.depth, c.frame.K, c.frame.mesh, c.T0)
-            best = min(best, (time.perf_counter() - t0) * 1e3)
-        rows.append((c.label, best, res.pose.tolist()))
-    Path(out).write_text(json.dumps(rows))
+def load_base(rev: str, folder: Path):
+    """BASE_REV's sdk/scflow2 as the package scflow2_base (unpacked under folder)."""
+    data = subprocess.run(["git", "archive", rev, "sdk/scflow2"], cwd=ROOT, capture_output=True, check=True).stdout
+    with tarfile.open(fileobj=io.BytesIO(data)) as tar:
+        tar.extractall(folder, filter="data")
+    (folder / "sdk" / "scflow2").rename(folder / "scflow2_base")
+    sys.path.insert(0, str(folder))
+    base = importlib.import_module("scflow2_base")
+    importlib.import_module("scflow2_base.refine.graphs")._SHARED_POOL["ready"] = True  # the pool this process made
+    return base
 
 
-def report(base: list[list], head: list[list], rev: str, head_rev: str, args) -> str:
-    tb = np.min([[r[1] for r in run] for run in base], 0)
-    th = np.min([[r[1] for r in run] for run in head], 0)
-    labels = np.array([r[0] for r in base[0]])
-    same = all(np.array_equal(np.array(a[2]), np.array(b[2])) for a, b in zip(base[0], head[0]))
-    lines = [f"# Refine time of {head_rev} against {rev}", "",
-             f"Command: `python benchmarks/code_ab.py {rev} --rounds {args.rounds} --n {args.n} --reps {args.reps} "
-             f"--seed {args.seed}`; {len(labels)} cases, each the best of {args.reps} refines a round, best over "
-             f"{args.rounds} rounds of alternating processes. Poses identical: {'yes' if same else '**no**'}.", "",
+def as_base_mesh(base, mesh, cache: dict):
+    """The same prepared mesh (its arrays and BVH shared) as an instance of the base package's class."""
+    if id(mesh) not in cache:
+        m = object.__new__(base.PreparedMesh)
+        m.__dict__.update(mesh.__dict__)
+        cache[id(mesh)] = m
+    return cache[id(mesh)]
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("base", help="the revision to compare the working tree with")
+    p.add_argument("--n", type=int, default=12, help="frames a group (default 12)")
+    p.add_argument("--reps", type=int, default=3, help="timed refines of a case by each (default 3)")
+    p.add_argument("--seed", type=int, default=1, help="frame and start seed (default 1: held out)")
+    p.add_argument("--out", help="write the table here as well")
+    args = p.parse_args(argv)
+    head_rev = subprocess.run(["git", "describe", "--always", "--dirty"], cwd=ROOT, capture_output=True,
+                              text=True, check=True).stdout.strip()
+    head = PoseRefiner.from_onnx(default_model_dir())
+    frames = make_frames(zoo_sources(registry_cache=None), args.n, args.seed, False)
+    cases = build_cases(frames, [5, 10, 20], args.n, args.n, args.seed)
+    with tempfile.TemporaryDirectory() as tmp:
+        base_pkg = load_base(args.base, Path(tmp))
+        base = base_pkg.PoseRefiner.from_onnx(default_model_dir())
+        meshes: dict = {}
+        rows = []  # (group, base ms, head ms, poses equal)
+        for k, c in enumerate(cases):
+            f = c.frame
+            sides = {"base": (base, as_base_mesh(base_pkg, f.mesh, meshes)), "head": (head, f.mesh)}
+            poses = {name: r.refine(f.rgb, f.depth, f.K, m, c.T0).pose for name, (r, m) in sides.items()}
+            best = {"base": np.inf, "head": np.inf}
+            for rep in range(args.reps):
+                for name in (("base", "head") if (k + rep) % 2 == 0 else ("head", "base")):
+                    r, m = sides[name]
+                    t0 = time.perf_counter()
+                    r.refine(f.rgb, f.depth, f.K, m, c.T0)
+                    best[name] = min(best[name], (time.perf_counter() - t0) * 1e3)
+            rows.append((c.label, best["base"], best["head"], bool(np.array_equal(poses["base"], poses["head"]))))
+    text = report(rows, args, head_rev)
+    print(text)
+    if args.out:
+        Path(args.out).write_text(text)
+
+
+def report(rows, args, head_rev: str) -> str:
+    labels = np.array([r[0] for r in rows])
+    tb, th = np.array([r[1] for r in rows]), np.array([r[2] for r in rows])
+    same = sum(r[3] for r in rows)
+    lines = [f"# Refine time of {head_rev} against {args.base}", "",
+             f"Command: `python benchmarks/code_ab.py {args.base} --n {args.n} --reps {args.reps} --seed {args.seed}`; "
+             f"{len(rows)} cases, each refined {args.reps} times by both in turn (best kept); the same poses on "
+             f"{same} of {len(rows)}.", "",
              "| cases | n | base p50 ms | head p50 ms | ratio of p50 | per-case ratio, median | per-case ratio, p10-p90 |",
              "|---|---|---|---|---|---|---|"]
     for g in dict.fromkeys(labels):
@@ -67,44 +106,10 @@ def report(base: list[list], head: list[list], rev: str, head_rev: str, args) ->
         lines.append(f"| {g} | {int(m.sum())} | {np.median(tb[m]):.1f} | {np.median(th[m]):.1f} | "
                      f"{np.median(th[m]) / np.median(tb[m]):.3f} | {np.median(r):.3f} | "
                      f"{np.percentile(r, 10):.2f}-{np.percentile(r, 90):.2f} |")
+    r = th / tb
+    lines.append(f"| all | {len(rows)} | {np.median(tb):.1f} | {np.median(th):.1f} | {np.median(th) / np.median(tb):.3f} | "
+                 f"{np.median(r):.3f} | {np.percentile(r, 10):.2f}-{np.percentile(r, 90):.2f} |")
     return "\n".join(lines) + "\n"
-
-
-def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("base", nargs="?", help="the revision to compare the working tree with")
-    p.add_argument("--rounds", type=int, default=4, help="processes per revision (default 4)")
-    p.add_argument("--n", type=int, default=12, help="frames a group (default 12)")
-    p.add_argument("--reps", type=int, default=2, help="timed refines of a case a round (default 2)")
-    p.add_argument("--seed", type=int, default=1, help="frame and start seed (default 1: held out)")
-    p.add_argument("--out", help="write the table here as well")
-    p.add_argument("--child", help=argparse.SUPPRESS)
-    args = p.parse_args(argv)
-    if args.child:
-        return child(args.child, args.n, args.reps, args.seed)
-    if not args.base:
-        p.error("BASE_REV is required")
-    head_rev = subprocess.run(["git", "describe", "--always", "--dirty"], cwd=ROOT, capture_output=True,
-                              text=True, check=True).stdout.strip()
-    with tempfile.TemporaryDirectory() as tmp:
-        tree = Path(tmp) / "base"
-        subprocess.run(["git", "worktree", "add", "--detach", "-q", str(tree), args.base], cwd=ROOT, check=True)
-        try:
-            runs: dict[str, list] = {"base": [], "head": []}
-            for k in range(args.rounds):
-                for side, sdk in (("base", tree / "sdk"), ("head", ROOT / "sdk")):
-                    out = Path(tmp) / f"{side}_{k}.json"
-                    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(sdk), os.environ.get("PYTHONPATH", "")])}
-                    subprocess.run([sys.executable, __file__, "--child", str(out), "--n", str(args.n), "--reps",
-                                    str(args.reps), "--seed", str(args.seed)], env=env, check=True)
-                    runs[side].append(json.loads(out.read_text()))
-                print(f"round {k + 1} of {args.rounds} done", flush=True)
-        finally:
-            subprocess.run(["git", "worktree", "remove", "--force", str(tree)], cwd=ROOT, check=False)
-    text = report(runs["base"], runs["head"], args.base, head_rev, args)
-    print(text)
-    if args.out:
-        Path(args.out).write_text(text)
 
 
 if __name__ == "__main__":
