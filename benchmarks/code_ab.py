@@ -4,10 +4,11 @@ both refiners share onnxruntime's thread pool, and each case is refined by both 
 alternating, so that the machine's drift falls on both alike. For changes that should only make the
 SDK faster: it also says whether both return the same poses.
 
-    python benchmarks/code_ab.py BASE_REV [--n 12] [--reps 3] [--seed 1] [--out FILE.md]
+    python benchmarks/code_ab.py BASE_REV [--n 12] [--reps 3] [--seed 1] [--bop DATASET RESULTS] [--out FILE.md]
 
 Cases: bench.latency's, N frames a level at L5 / L10 / L20 and N paper-jitter starts (procedural
-meshes of the validation zoo; the bundled model of the working tree for both), each refined once by
+meshes of the validation zoo; the bundled model of the working tree for both); with --bop, each
+estimate of a BOP results file instead, refined alone (group "bop"). Each case is refined once by
 both before it is timed, then REPS times by each (best kept). Per group: the median refine of each,
 the ratio of the medians and the per-case ratios (HEAD / BASE).
 """
@@ -23,10 +24,13 @@ import tarfile
 import tempfile
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
 from scflow2 import PoseRefiner, default_model_dir
+from scflow2.bop import BopDataset, read_results_csv
+from scflow2.render import PreparedMesh
 from scflow2_training.bench.frames import make_frames, zoo_sources
 from scflow2_training.bench.latency import build_cases
 
@@ -54,19 +58,32 @@ def as_base_mesh(base, mesh, cache: dict):
     return cache[id(mesh)]
 
 
+def bop_cases(dataset: str, results: str) -> list[SimpleNamespace]:
+    """Each estimate of a BOP results file as a case (label "bop"; frame: rgb, depth, K, mesh)."""
+    ds, cases, meshes = BopDataset(dataset), [], {}
+    for e in read_results_csv(results):
+        if e.obj_id not in meshes:
+            meshes[e.obj_id] = PreparedMesh(ds.load_mesh(e.obj_id))
+        frame = SimpleNamespace(rgb=ds.rgb(e.scene_id, e.im_id), depth=ds.depth(e.scene_id, e.im_id),
+                                K=ds.camera(e.scene_id, e.im_id), mesh=meshes[e.obj_id])
+        cases.append(SimpleNamespace(label="bop", frame=frame, T0=e.T_cam_obj))
+    return cases
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("base", help="the revision to compare the working tree with")
     p.add_argument("--n", type=int, default=12, help="frames a group (default 12)")
     p.add_argument("--reps", type=int, default=3, help="timed refines of a case by each (default 3)")
     p.add_argument("--seed", type=int, default=1, help="frame and start seed (default 1: held out)")
+    p.add_argument("--bop", nargs=2, metavar=("DATASET", "RESULTS"), help="a BOP dataset folder and a results CSV")
     p.add_argument("--out", help="write the table here as well")
     args = p.parse_args(argv)
     head_rev = subprocess.run(["git", "describe", "--always", "--dirty"], cwd=ROOT, capture_output=True,
                               text=True, check=True).stdout.strip()
     head = PoseRefiner.from_onnx(default_model_dir())
-    frames = make_frames(zoo_sources(registry_cache=None), args.n, args.seed, False)
-    cases = build_cases(frames, [5, 10, 20], args.n, args.n, args.seed)
+    cases = bop_cases(*args.bop) if args.bop else build_cases(
+        make_frames(zoo_sources(registry_cache=None), args.n, args.seed, False), [5, 10, 20], args.n, args.n, args.seed)
     with tempfile.TemporaryDirectory() as tmp:
         base_pkg = load_base(args.base, Path(tmp))
         base = base_pkg.PoseRefiner.from_onnx(default_model_dir())
@@ -90,25 +107,27 @@ def main(argv=None) -> None:
         Path(args.out).write_text(text)
 
 
+def row(group: str, tb: np.ndarray, th: np.ndarray) -> str:
+    r = th / tb
+    return (f"| {group} | {len(tb)} | {np.median(tb):.1f} | {np.median(th):.1f} | {np.median(th) / np.median(tb):.3f} | "
+            f"{tb.mean():.1f} | {th.mean():.1f} | {np.median(r):.3f} | {np.percentile(r, 10):.2f}-{np.percentile(r, 90):.2f} |")
+
+
 def report(rows, args, head_rev: str) -> str:
     labels = np.array([r[0] for r in rows])
     tb, th = np.array([r[1] for r in rows]), np.array([r[2] for r in rows])
     same = sum(r[3] for r in rows)
     lines = [f"# Refine time of {head_rev} against {args.base}", "",
-             f"Command: `python benchmarks/code_ab.py {args.base} --n {args.n} --reps {args.reps} --seed {args.seed}`; "
+             f"Command: `python benchmarks/code_ab.py {args.base} --n {args.n} --reps {args.reps} --seed {args.seed}"
+             + (f" --bop {' '.join(args.bop)}" if args.bop else "") + "`; "
              f"{len(rows)} cases, each refined {args.reps} times by both in turn (best kept); the same poses on "
              f"{same} of {len(rows)}.", "",
-             "| cases | n | base p50 ms | head p50 ms | ratio of p50 | per-case ratio, median | per-case ratio, p10-p90 |",
-             "|---|---|---|---|---|---|---|"]
+             "| cases | n | base p50 ms | head p50 ms | ratio of p50 | base mean ms | head mean ms | per-case ratio, median | per-case ratio, p10-p90 |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for g in dict.fromkeys(labels):
         m = labels == g
-        r = th[m] / tb[m]
-        lines.append(f"| {g} | {int(m.sum())} | {np.median(tb[m]):.1f} | {np.median(th[m]):.1f} | "
-                     f"{np.median(th[m]) / np.median(tb[m]):.3f} | {np.median(r):.3f} | "
-                     f"{np.percentile(r, 10):.2f}-{np.percentile(r, 90):.2f} |")
-    r = th / tb
-    lines.append(f"| all | {len(rows)} | {np.median(tb):.1f} | {np.median(th):.1f} | {np.median(th) / np.median(tb):.3f} | "
-                 f"{np.median(r):.3f} | {np.percentile(r, 10):.2f}-{np.percentile(r, 90):.2f} |")
+        lines.append(row(g, tb[m], th[m]))
+    lines.append(row("all", tb, th))
     return "\n".join(lines) + "\n"
 
 
