@@ -2,7 +2,8 @@
 BASE_REV's `sdk/scflow2` is unpacked as the package `scflow2_base` (the SDK's own imports are relative),
 both refiners share onnxruntime's thread pool, and each case is refined by both in turn, the order
 alternating, so that the machine's drift falls on both alike. For changes that should only make the
-SDK faster: it also says whether both return the same poses.
+SDK faster: it also says whether both return the same results (pose, score, confidence, status and
+chosen candidate).
 
     python benchmarks/code_ab.py BASE_REV [--n 12] [--reps 3] [--seed 1] [--bop DATASET RESULTS] [--out FILE.md]
 
@@ -28,6 +29,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
+import scflow2.refine.graphs as head_graphs
 from scflow2 import PoseRefiner, default_model_dir
 from scflow2.bop import BopDataset, read_results_csv
 from scflow2.render import PreparedMesh
@@ -45,17 +47,25 @@ def load_base(rev: str, folder: Path):
     (folder / "sdk" / "scflow2").rename(folder / "scflow2_base")
     sys.path.insert(0, str(folder))
     base = importlib.import_module("scflow2_base")
-    importlib.import_module("scflow2_base.refine.graphs")._SHARED_POOL["ready"] = True  # the pool this process made
+    # onnxruntime's thread pool is per process: the base's sessions use it as the head's do
+    importlib.import_module("scflow2_base.refine.graphs")._SHARED_POOL["ready"] = head_graphs._SHARED_POOL["ready"]
     return base
 
 
 def as_base_mesh(base, mesh, cache: dict):
-    """The same prepared mesh (its arrays and BVH shared) as an instance of the base package's class."""
+    """The same mesh prepared by the base package (its own BVH and cached geometry)."""
     if id(mesh) not in cache:
-        m = object.__new__(base.PreparedMesh)
-        m.__dict__.update(mesh.__dict__)
-        cache[id(mesh)] = m
+        cache[id(mesh)] = base.PreparedMesh(mesh.trimesh, appearance=mesh.appearance, name=mesh.name)
     return cache[id(mesh)]
+
+
+def outcome(res) -> tuple:
+    """What both revisions must agree on: the pose, score, confidence, status and chosen candidate."""
+    return res.pose.tobytes(), res.score, res.confidence, str(res.status.value), str(res.chosen.value)
+
+
+def git(*cmd: str) -> str:
+    return subprocess.run(["git", *cmd], cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
 
 
 def bop_cases(dataset: str, results: str) -> list[SimpleNamespace]:
@@ -79,11 +89,13 @@ def main(argv=None) -> None:
     p.add_argument("--bop", nargs=2, metavar=("DATASET", "RESULTS"), help="a BOP dataset folder and a results CSV")
     p.add_argument("--out", help="write the table here as well")
     args = p.parse_args(argv)
-    head_rev = subprocess.run(["git", "describe", "--always", "--dirty"], cwd=ROOT, capture_output=True,
-                              text=True, check=True).stdout.strip()
+    head_rev = git("describe", "--always", "--dirty")
+    args.base_commit = git("rev-parse", "--short", args.base)
     head = PoseRefiner.from_onnx(default_model_dir())
     cases = bop_cases(*args.bop) if args.bop else build_cases(
         make_frames(zoo_sources(registry_cache=None), args.n, args.seed, False), [5, 10, 20], args.n, args.n, args.seed)
+    if not cases:
+        raise SystemExit("no cases to time (an empty results file?)")
     with tempfile.TemporaryDirectory() as tmp:
         base_pkg = load_base(args.base, Path(tmp))
         base = base_pkg.PoseRefiner.from_onnx(default_model_dir())
@@ -92,7 +104,7 @@ def main(argv=None) -> None:
         for k, c in enumerate(cases):
             f = c.frame
             sides = {"base": (base, as_base_mesh(base_pkg, f.mesh, meshes)), "head": (head, f.mesh)}
-            poses = {name: r.refine(f.rgb, f.depth, f.K, m, c.T0).pose for name, (r, m) in sides.items()}
+            first = {name: outcome(r.refine(f.rgb, f.depth, f.K, m, c.T0)) for name, (r, m) in sides.items()}
             best = {"base": np.inf, "head": np.inf}
             for rep in range(args.reps):
                 for name in (("base", "head") if (k + rep) % 2 == 0 else ("head", "base")):
@@ -100,7 +112,7 @@ def main(argv=None) -> None:
                     t0 = time.perf_counter()
                     r.refine(f.rgb, f.depth, f.K, m, c.T0)
                     best[name] = min(best[name], (time.perf_counter() - t0) * 1e3)
-            rows.append((c.label, best["base"], best["head"], bool(np.array_equal(poses["base"], poses["head"]))))
+            rows.append((c.label, best["base"], best["head"], first["base"] == first["head"]))
     text = report(rows, args, head_rev)
     print(text)
     if args.out:
@@ -117,11 +129,11 @@ def report(rows, args, head_rev: str) -> str:
     labels = np.array([r[0] for r in rows])
     tb, th = np.array([r[1] for r in rows]), np.array([r[2] for r in rows])
     same = sum(r[3] for r in rows)
-    lines = [f"# Refine time of {head_rev} against {args.base}", "",
+    lines = [f"# Refine time of {head_rev} against {args.base} ({args.base_commit})", "",
              f"Command: `python benchmarks/code_ab.py {args.base} --n {args.n} --reps {args.reps} --seed {args.seed}"
              + (f" --bop {' '.join(args.bop)}" if args.bop else "") + "`; "
-             f"{len(rows)} cases, each refined {args.reps} times by both in turn (best kept); the same poses on "
-             f"{same} of {len(rows)}.", "",
+             f"{len(rows)} cases, each refined {args.reps} times by both in turn (best kept); the same pose, score, "
+             f"confidence, status and chosen candidate on {same} of {len(rows)}.", "",
              "| cases | n | base p50 ms | head p50 ms | ratio of p50 | base mean ms | head mean ms | per-case ratio, median | per-case ratio, p10-p90 |",
              "|---|---|---|---|---|---|---|---|---|"]
     for g in dict.fromkeys(labels):

@@ -109,6 +109,13 @@ def test_scene_nearest_hit_and_instances(box_mesh, sphere_mesh, K_vga):
     assert (r.instance == 0).sum() < alone.mask.sum()
 
 
+def test_a_pose_beyond_float_range_renders_nothing(box_mesh, K_vga):
+    """A finite pose whose projection overflows casts no ray (an empty render, no exception)."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        r = render(box_mesh, K_vga, make_pose(np.eye(3), [1e306, 0.0, 1.0]), (48, 64))
+    assert not r.mask.any() and not r.depth.any()
+
+
 def test_bvh_is_built_once(bumpy_mesh, K_vga):
     T = make_pose(np.eye(3), [0, 0, 0.5])
     render(bumpy_mesh, K_vga, T, (64, 64))

@@ -13,6 +13,7 @@ from .geometry.se3 import nearest_rotation
 ROTATION_TOL = 1e-3  # poses from files are rigid only to their text or float32 precision (5 digits: ~1e-5)
 ROTATION_EXACT = 1e-12  # rigid to float64 rounding: returned unchanged
 _EYE3 = np.eye(3)
+_EYE3.flags.writeable = False
 MIN_DEPTH_M = 0.01  # an object closer than 1 cm to the camera centre is rejected
 MIN_MEDIAN_DEPTH_M = 0.05  # a depth image whose median valid depth is below 5 cm is mis-scaled
 
@@ -43,7 +44,7 @@ def rotation_deviation(T) -> float:
     if T.shape not in ((4, 4), (3, 3)):
         raise InputError(f"rotation_deviation needs a (4, 4) pose or a (3, 3) rotation, got shape {T.shape}.")
     R = T[:3, :3]
-    return float(np.abs(R.T @ R - np.eye(3)).max())
+    return float(np.abs(R.T @ R - _EYE3).max())  # check_pose computes the same inline
 
 
 def check_pose(T, name: str = "pose") -> np.ndarray:

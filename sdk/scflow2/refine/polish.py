@@ -174,7 +174,7 @@ def _render_model(mesh: PreparedMesh, K_crop: np.ndarray, T: np.ndarray, shape: 
 
 def box_motion(mesh: PreparedMesh, K: np.ndarray, T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
     """Max bounding-box corner displacement between two poses: (metres, pixels)."""
-    c = mesh.bbox_corners
+    c, T_a, T_b = mesh.bbox_corners, np.asarray(T_a, np.float64), np.asarray(T_b, np.float64)
     a, b = c @ T_a[:3, :3].T + T_a[:3, 3], c @ T_b[:3, :3].T + T_b[:3, 3]
     d_m = float(np.sqrt(((a - b) ** 2).sum(1)).max())
     if min(a[:, 2].min(), b[:, 2].min()) <= 1e-6:

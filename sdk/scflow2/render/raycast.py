@@ -83,6 +83,8 @@ def _ray_window(mesh: PreparedMesh, K: np.ndarray, T_cam_obj: np.ndarray, h: int
     if c[2] > radius * 1.001:
         su0, su1, sv0, sv1 = _sphere_window(K, c, radius)
         lo_u, hi_u, lo_v, hi_v = max(lo_u, su0), min(hi_u, su1), max(lo_v, sv0), min(hi_v, sv1)
+    if not all(map(math.isfinite, (lo_u, hi_u, lo_v, hi_v))):  # an overflowing pose: nothing to cast
+        return 0, 0, 0, 0
     u0, v0 = math.floor(lo_u - 1), math.floor(lo_v - 1)
     u1, v1 = math.ceil(hi_u + 2), math.ceil(hi_v + 2)
     return max(u0, 0), min(u1, w), max(v0, 0), min(v1, h)
@@ -135,6 +137,11 @@ def _intersect(mesh: PreparedMesh, T_cam_obj: np.ndarray, rays_cam: np.ndarray, 
     ng /= np.sqrt(np.maximum(np.einsum("ij,ij->i", ng, ng), 1e-300))[:, None]
     uv = np.stack([out["u"].take(hit), out["v"].take(hit)], 1) if need_uv else None
     return hit, tt, out["primID"].take(hit).astype(np.int64), uv, origin + tt[:, None] * d, d, ng
+
+
+def _reads_bary(app: Appearance) -> bool:
+    """Whether _albedo interpolates over the hit face (a texture or vertex colours)."""
+    return app.albedo_fn is None and not (app.texture is None and app.vertex_colors is None)
 
 
 def _albedo(app: Appearance, mesh: PreparedMesh, face, bary, x_obj, n_obj) -> np.ndarray:
@@ -216,7 +223,8 @@ def render_scene(
         if u1 <= u0 or v1 <= v0:
             continue
         sub = _window_rays(K, u0, u1, v0, v1)
-        hit, t, face, bary, x_obj, d_obj, n_obj = _intersect(mesh, T_cam_obj, sub, shade)
+        app = appearance or mesh.appearance
+        hit, t, face, bary, x_obj, d_obj, n_obj = _intersect(mesh, T_cam_obj, sub, shade and _reads_bary(app))
         rows, cols = np.divmod(hit, u1 - u0)
         flat = (rows + v0) * w + cols + u0
         if k > 0:  # several meshes: keep the nearest hit per pixel
@@ -232,7 +240,7 @@ def render_scene(
         xyz_obj.reshape(-1, 3)[flat] = x_obj
         normals.reshape(-1, 3)[flat] = n_cam
         if shade:
-            rgb.reshape(-1, 3)[flat] = _shade(light, appearance or mesh.appearance, mesh, face, bary, x_obj, n_obj, n_cam,
+            rgb.reshape(-1, 3)[flat] = _shade(light, app, mesh, face, bary, x_obj, n_obj, n_cam,
                                      d_obj @ T_cam_obj[:3, :3].T if light.specular > 0 else None)
     mask = instance >= 0
     return RenderResult(rgb, depth, mask, xyz_obj, normals, face_id, instance)
