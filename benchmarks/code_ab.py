@@ -53,9 +53,9 @@ def load_base(rev: str, folder: Path):
 
 
 def as_base_mesh(base, mesh, cache: dict):
-    """The same mesh prepared by the base package (its own BVH and cached geometry)."""
+    """The same mesh prepared by the base package (its own BVH and cached geometry, the same diameter)."""
     if id(mesh) not in cache:
-        cache[id(mesh)] = base.PreparedMesh(mesh.trimesh, appearance=mesh.appearance, name=mesh.name)
+        cache[id(mesh)] = base.PreparedMesh(mesh.trimesh, appearance=mesh.appearance, name=mesh.name, diameter=mesh.diameter)
     return cache[id(mesh)]
 
 
