@@ -89,7 +89,7 @@ def main(argv=None) -> None:
     p.add_argument("--bop", nargs=2, metavar=("DATASET", "RESULTS"), help="a BOP dataset folder and a results CSV")
     p.add_argument("--out", help="write the table here as well")
     args = p.parse_args(argv)
-    head_rev = git("describe", "--always", "--dirty")
+    head_rev = git("describe", "--always") + ("-dirty" if git("status", "--porcelain", "--", "sdk") else "")  # the SDK's state
     args.base_commit = git("rev-parse", "--short", args.base)
     head = PoseRefiner.from_onnx(default_model_dir())
     cases = bop_cases(*args.bop) if args.bop else build_cases(
