@@ -12,10 +12,10 @@ from .geometry.se3 import nearest_rotation
 
 ROTATION_TOL = 1e-3  # poses from files are rigid only to their text or float32 precision (5 digits: ~1e-5)
 ROTATION_EXACT = 1e-12  # rigid to float64 rounding: returned unchanged
-_EYE3 = np.eye(3)
-_EYE3.flags.writeable = False
 MIN_DEPTH_M = 0.01  # an object closer than 1 cm to the camera centre is rejected
 MIN_MEDIAN_DEPTH_M = 0.05  # a depth image whose median valid depth is below 5 cm is mis-scaled
+_EYE3 = np.eye(3)
+_EYE3.flags.writeable = False
 
 
 def check_K(K, name: str = "K") -> np.ndarray:
