@@ -32,7 +32,7 @@ import numpy as np
 import scflow2.refine.graphs as head_graphs
 from scflow2 import PoseRefiner, default_model_dir
 from scflow2.bop import BopDataset, read_results_csv
-from scflow2.render import PreparedMesh
+from scflow2_training.bench.bop_eval import bop_models
 from scflow2_training.bench.frames import make_frames, zoo_sources
 from scflow2_training.bench.latency import build_cases
 
@@ -70,10 +70,10 @@ def git(*cmd: str) -> str:
 
 def bop_cases(dataset: str, results: str) -> list[SimpleNamespace]:
     """Each estimate of a BOP results file as a case (label "bop"; frame: rgb, depth, K, mesh)."""
-    ds, cases, meshes = BopDataset(dataset), [], {}
-    for e in read_results_csv(results):
-        if e.obj_id not in meshes:
-            meshes[e.obj_id] = PreparedMesh(ds.load_mesh(e.obj_id))
+    ds, estimates = BopDataset(dataset), read_results_csv(results)
+    meshes = bop_models(ds, sorted({e.obj_id for e in estimates})).meshes  # as the BOP benchmark prepares them
+    cases = []
+    for e in estimates:
         frame = SimpleNamespace(rgb=ds.rgb(e.scene_id, e.im_id), depth=ds.depth(e.scene_id, e.im_id),
                                 K=ds.camera(e.scene_id, e.im_id), mesh=meshes[e.obj_id])
         cases.append(SimpleNamespace(label="bop", frame=frame, T0=e.T_cam_obj))

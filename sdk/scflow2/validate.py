@@ -14,8 +14,6 @@ ROTATION_TOL = 1e-3  # poses from files are rigid only to their text or float32 
 ROTATION_EXACT = 1e-12  # rigid to float64 rounding: returned unchanged
 MIN_DEPTH_M = 0.01  # an object closer than 1 cm to the camera centre is rejected
 MIN_MEDIAN_DEPTH_M = 0.05  # a depth image whose median valid depth is below 5 cm is mis-scaled
-_EYE3 = np.eye(3)
-_EYE3.flags.writeable = False
 
 
 def check_K(K, name: str = "K") -> np.ndarray:
@@ -44,7 +42,7 @@ def rotation_deviation(T) -> float:
     if T.shape not in ((4, 4), (3, 3)):
         raise InputError(f"rotation_deviation needs a (4, 4) pose or a (3, 3) rotation, got shape {T.shape}.")
     R = T[:3, :3]
-    return float(np.abs(R.T @ R - _EYE3).max())  # check_pose computes the same inline
+    return float(np.abs(R.T @ R - np.eye(3)).max())
 
 
 def check_pose(T, name: str = "pose") -> np.ndarray:
@@ -58,15 +56,12 @@ def check_pose(T, name: str = "pose") -> np.ndarray:
     if not np.issubdtype(T.dtype, np.number):
         raise InputError(f"{name} must be numeric, got dtype {T.dtype}.")
     T = T.astype(np.float64)  # a copy: the caller's array is never changed
-    if not np.isfinite(T).all():
+    if not np.all(np.isfinite(T)):
         raise InputError(f"{name} contains NaN or inf; pass a finite rigid transform.")
-    last = T[3].tolist()
-    if max(abs(last[0]), abs(last[1]), abs(last[2]), abs(last[3] - 1.0)) > 1e-5:
-        raise InputError(f"{name} must have last row [0, 0, 0, 1], got {last}.")
+    if np.abs(T[3] - (0.0, 0.0, 0.0, 1.0)).max() > 1e-5:
+        raise InputError(f"{name} must have last row [0, 0, 0, 1], got {T[3].tolist()}.")
     R = T[:3, :3]
-    err = float(np.abs(R.T @ R - _EYE3).max())  # rotation_deviation, without its checks (it runs per render)
-    (a, b, c), (d, e, f), (g, h, i) = R.tolist()
-    det = a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+    err, det = rotation_deviation(T), float(np.linalg.det(R))
     if err > ROTATION_TOL:
         raise InputError(
             f"{name} is not rigid: R^T R deviates from I by {err:.2e} (accepted up to {ROTATION_TOL:g}, "

@@ -55,7 +55,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..geometry.camera import depth_to_xyz, project
-from ..geometry.se3 import se3_exp
+from ..geometry.se3 import se3_act, se3_exp
 from ..render import PreparedMesh, RenderResult, render_strided
 
 MAX_STEPS = 20
@@ -174,12 +174,11 @@ def _render_model(mesh: PreparedMesh, K_crop: np.ndarray, T: np.ndarray, shape: 
 
 def box_motion(mesh: PreparedMesh, K: np.ndarray, T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
     """Max bounding-box corner displacement between two poses: (metres, pixels)."""
-    c, T_a, T_b = mesh.bbox_corners, np.asarray(T_a, np.float64), np.asarray(T_b, np.float64)
-    a, b = c @ T_a[:3, :3].T + T_a[:3, 3], c @ T_b[:3, :3].T + T_b[:3, 3]
-    d_m = float(np.sqrt(((a - b) ** 2).sum(1)).max())
+    a, b = se3_act(T_a, mesh.bbox_corners), se3_act(T_b, mesh.bbox_corners)
+    d_m = float(np.linalg.norm(a - b, axis=1).max())
     if min(a[:, 2].min(), b[:, 2].min()) <= 1e-6:
         return d_m, np.inf
-    return d_m, float(np.sqrt(((project(K, a) - project(K, b)) ** 2).sum(1)).max())
+    return d_m, float(np.linalg.norm(project(K, a) - project(K, b), axis=1).max())
 
 
 def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:

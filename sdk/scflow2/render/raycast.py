@@ -19,6 +19,8 @@ from typing import Sequence
 
 import numpy as np
 
+from ..geometry.camera import project
+from ..geometry.se3 import se3_act
 from ..validate import check_image_size, check_K, check_pose
 from .mesh import Appearance, PreparedMesh, as_prepared
 
@@ -71,15 +73,13 @@ def _ray_window(mesh: PreparedMesh, K: np.ndarray, T_cam_obj: np.ndarray, h: int
     """Pixel rectangle (u0, u1, v0, v1) that can contain the mesh: the projected bounding box
     corners, intersected with the projected bounding sphere (tighter for round or rotated
     shapes); the whole image when the box straddles the camera plane."""
-    R, t = T_cam_obj[:3, :3], T_cam_obj[:3, 3]
-    corners = mesh.bbox_corners @ R.T + t
-    if corners[:, 2].min() <= 1e-6:
+    corners = se3_act(T_cam_obj, mesh.bbox_corners)
+    if np.any(corners[:, 2] <= 1e-6):
         return 0, w, 0, h
-    uvw = corners @ K.T
-    u, v = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
-    lo_u, hi_u, lo_v, hi_v = float(u.min()), float(u.max()), float(v.min()), float(v.max())
+    uv = project(K, corners)
+    (lo_u, lo_v), (hi_u, hi_v) = uv.min(0).tolist(), uv.max(0).tolist()
     centre, radius = mesh.bounding_sphere
-    c = (R @ centre + t).tolist()
+    c = (T_cam_obj[:3, :3] @ centre + T_cam_obj[:3, 3]).tolist()
     if c[2] > radius * 1.001:
         su0, su1, sv0, sv1 = _sphere_window(K, c, radius)
         lo_u, hi_u, lo_v, hi_v = max(lo_u, su0), min(hi_u, su1), max(lo_v, sv0), min(hi_v, sv1)
