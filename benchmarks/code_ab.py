@@ -100,7 +100,7 @@ def main(argv=None) -> None:
         base_pkg = load_base(args.base, Path(tmp))
         base = base_pkg.PoseRefiner.from_onnx(default_model_dir())
         meshes: dict = {}
-        rows = []  # (group, base ms, head ms, poses equal)
+        rows = []  # (group, base ms, head ms, the same results)
         for k, c in enumerate(cases):
             f = c.frame
             sides = {"base": (base, as_base_mesh(base_pkg, f.mesh, meshes)), "head": (head, f.mesh)}
