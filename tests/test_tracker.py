@@ -8,7 +8,7 @@ import pytest
 import trimesh
 
 from scflow2 import (
-    InputError, MultiObjectTracker, PoseTracker, RefinerConfig, RefineResult, Status, TrackerConfig, TrackStatus,
+    InputError, MultiObjectTracker, PoseTracker, RefinerConfig, RefineResult, Source, Status, TrackerConfig, TrackStatus,
 )
 from scflow2.demo import DEMO_K, bundled_mesh, pose_errors
 from scflow2.geometry.se3 import make_pose, rotation_angle_deg, se3_exp, se3_log, so3_exp
@@ -223,11 +223,36 @@ def test_the_network_runs_only_where_the_polished_prediction_scores_low(refiner,
         tracker = PoseTracker(refiner, mesh, K_QVGA, sequence[0][2], TrackerConfig(network_below=below, polish=polish))
         for rgb, depth, T in sequence[:3]:
             built.clear(), shaded.clear()
+            tracker._multi._tracks[0].network_lost = False  # (the frame after a lost network run waits: tested below)
             res = tracker.update(rgb, depth)
             assert ("network" in res.refine.timings_ms) is runs and ("polish" in res.refine.timings_ms) is polish
             assert len(built) == len(shaded) == runs
             if polish or runs:  # (neither: the prediction is returned unrefined)
                 assert res.status is TrackStatus.TRACKING and pose_errors(mesh, res.pose, T)["add_mm"] < (3.0 if polish else 8.0)
+
+
+def test_the_network_waits_a_frame_where_it_lost_the_last_one(refiner, mesh, sequence):
+    """A frame that ran the network and returned the polished prediction anyway: the next frame
+    runs it only below min_score, the one after as network_below says again; network_below 0
+    keeps it on every frame."""
+    T = sequence[0][2]
+    track = _Track(mesh, T.copy())
+    cfg = TrackerConfig()
+    for timings, chosen, lost in (({"network": 1.0}, Source.POLISHED_INITIAL, True), ({"network": 1.0}, Source.POLISHED, False),
+                                  ({"network": 1.0}, Source.INITIAL, True), ({}, Source.POLISHED_INITIAL, False)):
+        track.observe(T, RefineResult(T, T, [T], Status.OK, 0.9, chosen, timings), cfg, 1.0)
+        assert track.network_lost is lost
+    tracker = PoseTracker(refiner, mesh, K_QVGA, T, TrackerConfig(network_below=1.0))  # the network wherever it can run
+    track = tracker._multi._tracks[0]
+    ran = []
+    for rgb, depth, _ in sequence[:3]:
+        track.network_lost = bool(ran) and ran[-1]  # as if each frame that ran it had lost
+        res = tracker.update(rgb, depth)
+        ran.append("network" in res.refine.timings_ms)
+        assert res.status is TrackStatus.TRACKING and res.score >= 0.5
+    assert ran == [True, False, True]
+    every = MultiObjectTracker(refiner, K_QVGA, {}, TrackerConfig(network_below=0.0))
+    assert every._after_loss is every._refiner
 
 
 @pytest.mark.parametrize("kw, match", [({"damping": 1.5}, "damping"), ({"lost_after": 0}, "lost_after"),

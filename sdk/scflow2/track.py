@@ -10,7 +10,9 @@ Per object and frame k (TRACKING.md, items 1 and 3):
     predicted_k = M_k T_{k-1}                        instead where frame k-1 was TRACKING with directions
                                                      its depth could not observe (`flow`): the motion
                                                      M_k the image flow measured, where it determines one
-    refined_k   = refine(frame_k, predicted_k)       the tracker's own cheap RefinerConfig
+    refined_k   = refine(frame_k, predicted_k)       the tracker's own cheap RefinerConfig: the network only
+                                                     where the polished prediction scores below network_below
+                                                     (below min_score after a frame where it ran and lost)
     T_k         = refined_k     if its score >= min_score   (TRACKING)
                 = predicted_k   otherwise                   (PREDICTED, then LOST after lost_after frames)
 While not tracking the prior keeps predicting from its own poses, so the velocity decays by
@@ -55,7 +57,10 @@ class TrackerConfig:
 
     network_below: the network runs only for an object whose polished prediction scores below
     this (0: every frame; the polish alone follows a well-predicted small motion at a third of
-    the cost); iterations: network iterations when it runs (a pose one frame old needs few);
+    the cost), and on the frame after one where it ran but the polished prediction was returned,
+    only below min_score (a small or noisy object can score about this with the right pose, and
+    the network then costs most of the update for nothing); iterations: network iterations when
+    it runs (a pose one frame old needs few);
     polish: the depth polish (of the prediction, and after the network); rescue: keep the
     refiner's rescue stages (registration, multi-start, turn, relocation) for low-scoring frames
     (slow, off: the prior and `reset` handle those frames; they keep their own thresholds, so with
@@ -127,6 +132,7 @@ class _Track:
     low: int = 0  # frames in a row below min_score
     weak: int = 0  # the last frame's weak directions (TrackResult.weak_dofs)
     frame: int = 0
+    network_lost: bool = False  # the last frame ran the network and returned the polished prediction
 
     def predict(self, damping: float) -> np.ndarray:
         P = se3_exp(damping * self.velocity) @ self.pose if self.velocity.any() else self.pose.copy()
@@ -155,6 +161,7 @@ class _Track:
                        "network's" if weak else "")
         out = TrackResult(pose.copy(), status, float(res.score), ms, message, self.frame, predicted, res, weak)
         self.pose, self.tracking, self.weak, self.frame = pose, ok, weak, self.frame + 1
+        self.network_lost = "network" in res.timings_ms and res.chosen.is_input
         return out
 
 
@@ -176,7 +183,10 @@ class MultiObjectTracker:
             raise InputError(f"config must be a TrackerConfig or None, got {type(config).__name__}.")
         self.config, self.K = config, check_K(K)
         self._source = refiner
-        self._refiner = PoseRefiner(refiner.folder, refiner.graphs, refiner.manifest, config.refiner_config(refiner.config))
+        cfg = config.refiner_config(refiner.config)
+        self._refiner = PoseRefiner(refiner.folder, refiner.graphs, refiner.manifest, cfg)
+        self._after_loss = self._refiner if not cfg.network_below else PoseRefiner(  # (0: the network on every frame)
+            refiner.folder, refiner.graphs, refiner.manifest, replace(cfg, network_below=min(cfg.network_below, config.min_score)))
         self._size: tuple[int, int] | None = None
         self._prev: tuple | None = None  # the last frame's (gray, depth) for the flow
         self._tracks: dict[Hashable, _Track] = {}
@@ -221,10 +231,16 @@ class MultiObjectTracker:
             return {}
         keys = list(self._tracks)
         gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY) if self.config.flow else None
-        predicted = [self._predict(self._tracks[k], gray) for k in keys]
-        results = self._refiner.refine_many(rgb, depth, self.K, [self._tracks[k].mesh for k in keys], predicted)
+        predicted = {k: self._predict(self._tracks[k], gray) for k in keys}
+        results = {}
+        for lost in (False, True):  # where the network lost last frame, it runs only below min_score
+            group = [k for k in keys if self._tracks[k].network_lost is lost]
+            refiner = self._after_loss if lost else self._refiner
+            if group:
+                results.update(zip(group, refiner.refine_many(rgb, depth, self.K, [self._tracks[k].mesh for k in group],
+                                                              [predicted[k] for k in group])))
         ms = (time.perf_counter() - t0) * 1e3
-        out = {k: self._tracks[k].observe(P, r, self.config, ms) for k, P, r in zip(keys, predicted, results)}
+        out = {k: self._tracks[k].observe(predicted[k], results[k], self.config, ms) for k in keys}
         self._prev = None if gray is None else (gray, depth)  # the frame the tracks' poses now belong to
         return out
 
