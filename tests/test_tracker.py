@@ -255,6 +255,18 @@ def test_the_network_waits_a_frame_where_it_lost_the_last_one(refiner, mesh, seq
     assert every._after_loss is every._refiner
 
 
+def test_objects_where_the_network_lost_are_refined_apart(refiner, mesh, table):
+    """In one frame of several objects, only those whose network lost last frame wait."""
+    box = PreparedMesh(trimesh.creation.box(extents=(0.08, 0.05, 0.12)), appearance=Appearance(color=(0.2, 0.4, 0.8)))
+    T_box, T_obj = make_pose(so3_exp([0.2, 0.6, 0.1]), [0.2, 0.05, 0.7]), make_pose(T0[:3, :3], [-0.08, -0.01, 0.62])
+    rgb, depth = render_frame([(mesh, T_obj), (box, T_box)], table)
+    multi = MultiObjectTracker(refiner, K_QVGA, {"obj": (mesh, T_obj), "box": (box, T_box)}, TrackerConfig(network_below=1.0))
+    multi._tracks["box"].network_lost = True
+    out = multi.update(rgb, depth)
+    assert "network" in out["obj"].refine.timings_ms and "network" not in out["box"].refine.timings_ms
+    assert out["obj"].status is out["box"].status is TrackStatus.TRACKING
+
+
 @pytest.mark.parametrize("kw, match", [({"damping": 1.5}, "damping"), ({"lost_after": 0}, "lost_after"),
                                        ({"iterations": -1}, "iterations"), ({"min_score": float("nan")}, "min_score"),
                                        ({"network_below": 2.0}, "network_below"), ({"budget_ms": 0.0}, "budget_ms"),
