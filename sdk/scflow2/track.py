@@ -185,8 +185,9 @@ class MultiObjectTracker:
         self._source = refiner
         cfg = config.refiner_config(refiner.config)
         self._refiner = PoseRefiner(refiner.folder, refiner.graphs, refiner.manifest, cfg)
+        after_loss = replace(cfg, network_below=min(cfg.network_below, config.min_score))
         self._after_loss = self._refiner if not cfg.network_below else PoseRefiner(  # (0: the network on every frame)
-            refiner.folder, refiner.graphs, refiner.manifest, replace(cfg, network_below=min(cfg.network_below, config.min_score)))
+            refiner.folder, refiner.graphs, refiner.manifest, after_loss)
         self._size: tuple[int, int] | None = None
         self._prev: tuple | None = None  # the last frame's (gray, depth) for the flow
         self._tracks: dict[Hashable, _Track] = {}
@@ -233,9 +234,8 @@ class MultiObjectTracker:
         gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY) if self.config.flow else None
         predicted = {k: self._predict(self._tracks[k], gray) for k in keys}
         results = {}
-        for lost in (False, True):  # where the network lost last frame, it runs only below min_score
-            group = [k for k in keys if self._tracks[k].network_lost is lost]
-            refiner = self._after_loss if lost else self._refiner
+        for refiner in dict.fromkeys((self._refiner, self._after_loss)):  # a batch each (one when they are the same)
+            group = [k for k in keys if self._refiner_for(self._tracks[k]) is refiner]
             if group:
                 results.update(zip(group, refiner.refine_many(rgb, depth, self.K, [self._tracks[k].mesh for k in group],
                                                               [predicted[k] for k in group])))
@@ -243,6 +243,10 @@ class MultiObjectTracker:
         out = {k: self._tracks[k].observe(predicted[k], results[k], self.config, ms) for k in keys}
         self._prev = None if gray is None else (gray, depth)  # the frame the tracks' poses now belong to
         return out
+
+    def _refiner_for(self, track: _Track) -> PoseRefiner:
+        """Where the network lost on the track's last frame, the refiner that runs it only below min_score."""
+        return self._after_loss if track.network_lost else self._refiner
 
     def _predict(self, track: _Track, gray) -> np.ndarray:
         """The refinement's start: where the last frame was TRACKING with directions its depth
