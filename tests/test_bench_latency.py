@@ -81,6 +81,7 @@ def test_tiny_run_writes_its_reports(tiny_run):
     assert [r["label"] for r in saved["records"]] == ["L5"] and list(saved["aggregates"]) == ["L5"]
     md = (out / "latency.md").read_text()
     assert "Command: `python -m scflow2_training.bench.latency --out" in md and "Skipped: --no-icp." in md
+    assert f"onnxruntime {saved['meta']['software']['onnxruntime']}" in md and saved["meta"]["software"]["cpu"]
     for title in ("## Refine time (ms)", "## Stage breakdown", "## How often each stage ran", "`chosen`", "GFLOP/s p50"):
         assert title in md, title
 

@@ -108,6 +108,8 @@ def test_tiny_run_writes_its_reports(tmp_path):
     md = (tmp_path / "track.md").read_text()
     assert saved["meta"]["command"] in md and "## Targets" in md and "| hidden |" in md
     assert data["targets"] == saved["targets"]
+    sw = saved["meta"]["software"]  # what the shares depend on beside the code: the CPU and the libraries' versions
+    assert sw["cpu"] and sw["numpy"] == np.__version__ and f"onnxruntime {sw['onnxruntime']}" in md
 
 
 def test_frames_rendered_up_front_are_the_frames_the_sequence_renders():

@@ -31,7 +31,7 @@ from scflow2.metrics import (
 from scflow2.render import PreparedMesh, render
 
 from .protocol import ADD_THRESHOLD, LMO_NAMES, MIN_VISIB_FRACT, N_MODEL_POINTS
-from .report import bop_markdown, command_line, peak_rss_mib, shown_path
+from .report import bop_markdown, command_line, peak_rss_mib, shown_path, software
 
 
 def _rigid(T: np.ndarray) -> np.ndarray:
@@ -276,7 +276,7 @@ def bench_bop(dataset: str | Path, results_csv: str | Path, out: str | Path | No
                    "date": datetime.now().astimezone().isoformat(timespec="seconds"),
                    "symmetric_in_models_info": [o for o in obj_ids if len(models.syms[o]) > 1],
                    "names": {str(o): LMO_NAMES.get(o, "") for o in obj_ids} if lmo else {},
-                   "wall_s": time.perf_counter() - t_start, "peak_rss_mib": peak_rss_mib()}
+                   "wall_s": time.perf_counter() - t_start, "peak_rss_mib": peak_rss_mib(), "software": software()}
     res["markdown"] = bop_markdown(res, lmo)
     if out is not None:
         (out / "bop_eval.md").write_text(res["markdown"])

@@ -38,7 +38,7 @@ from scflow2.render import PreparedMesh
 from .flops import graph_cost, numpy_matmul_peak_gflops
 from .frames import Frame, initial_poses, make_frames, paper_jitter_pose, zoo_sources
 from .methods import IcpMethod
-from .report import command_line, peak_rss_mib, shown_path
+from .report import command_line, peak_rss_mib, shown_path, software
 from .sweep import evaluate_pose, instance_ar
 
 LATENCY_LEVELS = (5, 10, 20, 50)
@@ -285,7 +285,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
             "symmetries": not args.no_symmetries, "threads": refiner.graphs.threads,
             "meshes_warmed": res["meshes_warmed"], "icp_skipped": res["icp_skipped"],
             "numpy_peak_gflops": numpy_matmul_peak_gflops(), "wall_s": time.perf_counter() - t_start,
-            "peak_rss_mib": peak_rss_mib()}
+            "peak_rss_mib": peak_rss_mib(), "software": software()}
     if paired:
         meta["paired_with"] = {"model": shown_path(base_model), "config": dataclasses.asdict(base_config)}
     out = {"meta": meta, "graphs": costs, "aggregates": summarise(res["records"], costs), "records": res["records"]}

@@ -5,8 +5,10 @@ sweeps, the before / after tables of a BOP results file, and the run facts in th
 from __future__ import annotations
 
 import json
+import platform
 import resource
 import shlex
+from importlib import metadata
 from pathlib import Path
 from typing import Sequence
 
@@ -28,6 +30,39 @@ def shown_path(path) -> str:
 def peak_rss_mib() -> float:
     """Peak resident memory of this process so far (MiB, ru_maxrss)."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+SOFTWARE = ("numpy", "onnxruntime", "opencv-python-headless", "embreex", "trimesh", "open3d")
+
+
+def software() -> dict:
+    """What a run's results depend on beside the code and model: the CPU and the versions of the
+    libraries whose arithmetic they go through (another CPU or onnxruntime rounds differently, and a
+    track on a knife's edge can be kept on one and lost on the other)."""
+    cpu = next((line.split(":", 1)[1].strip() for line in _read("/proc/cpuinfo").splitlines()
+                if line.startswith("model name")), platform.processor() or platform.machine())
+    out = {"cpu": cpu, "python": platform.python_version()}
+    for name in SOFTWARE:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            pass
+    return out
+
+
+def software_line(meta: dict) -> str:
+    """software() as a report's header shows it ("" for a run that did not record it)."""
+    sw = meta.get("software")
+    if not sw:
+        return ""
+    return f"CPU: {sw['cpu']}; " + ", ".join(f"{k} {v}" for k, v in sw.items() if k != "cpu") + "."
+
+
+def _read(path: str) -> str:
+    try:
+        return Path(path).read_text()
+    except OSError:
+        return ""
 
 
 def command_line(prog: str, argv: Sequence[str]) -> str:
@@ -62,7 +97,8 @@ def _header(meta: dict) -> str:
     return (f"Command: `{meta['command']}`  \n"
             f"Date: {meta['date']}; model: `{meta['model']}` (iterations: {meta['iterations']}); "
             f"n = {meta['n']} per level; seed {meta['seed']}; meshes: {meta['meshes']}; "
-            f"wall time {meta['wall_s']:.0f} s; peak memory {meta['peak_rss_mib']:.0f} MiB (ru_maxrss)")
+            f"wall time {meta['wall_s']:.0f} s; peak memory {meta['peak_rss_mib']:.0f} MiB (ru_maxrss)"
+            + (f"  \n{software_line(meta)}" if meta.get("software") else ""))
 
 
 def sanity_lines(agg_initial: dict) -> list[str]:
@@ -197,7 +233,8 @@ def bop_markdown(res: dict, lmo: bool = False) -> str:
     L += [f"Dataset `{meta['dataset']}`, results `{meta['results']}` ({meta['estimates']} estimates), model "
           f"`{meta['model']}` (iterations: {meta['iterations']}); {meta['date']}; refinement "
           f"{meta['refine_s']:.2f} s ({meta['refine_ms_per_estimate']:.0f} ms per estimate, refine_many per image); "
-          f"wall {meta['wall_s']:.1f} s; peak memory {meta['peak_rss_mib']:.0f} MiB", "",
+          f"wall {meta['wall_s']:.1f} s; peak memory {meta['peak_rss_mib']:.0f} MiB" + (
+              f"; {software_line(meta)}" if meta.get("software") else ""), "",
           "| | targets | AR | AR_VSD | AR_MSSD | AR_MSPD | ADD(-S)<0.1d |", "|---|---|---|---|---|---|---|"]
     for name, r in (("before", b), ("after", a)):
         L.append(f"| {name} | {r['targets']} | {_pct(r['ar'])} | {_pct(r['ar_vsd'])} | {_pct(r['ar_mssd'])} | "

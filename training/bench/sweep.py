@@ -37,7 +37,7 @@ from .protocol import (
 )
 from .bop_eval import main_bop
 from .report import (
-    command_line, peak_rss_mib, sanity_lines, shown_path, write_iteration_report, write_paper_jitter_report,
+    command_line, peak_rss_mib, sanity_lines, shown_path, software, write_iteration_report, write_paper_jitter_report,
     write_sweep_report,
 )
 
@@ -293,7 +293,7 @@ def _run_meta(args: argparse.Namespace, command: str, n: int, levels: list, mesh
             "iterations": args.iterations if args.iterations is not None else "model default",
             "n": n, "seed": args.seed, "meshes": mesh_desc, "levels": levels,
             "symmetries": "identity only" if args.no_symmetries else "found (bench/symmetry.py)",
-            "symmetric_instances": sum(len(f.symmetries) > 1 for f in frames),
+            "symmetric_instances": sum(len(f.symmetries) > 1 for f in frames), "software": software(),
             "frames": [{"instance": f.index, "mesh": f.name, "obj_id": f.obj_id, "diameter_m": f.diameter,
                         "K": f.K.tolist(), "T_gt": f.T_gt.tolist(), "occlusion": f.occlusion,
                         "visib_fract": f.visib_fract} for f in frames]}

@@ -39,7 +39,7 @@ from ..data.sequence import PROFILES, RgbdSequence, make_sequence, profile_sourc
 from .frames import Frame, MeshSource
 from .methods import IcpMethod
 from .protocol import ADD_THRESHOLD
-from .report import command_line, peak_rss_mib, pyplot, shown_path
+from .report import command_line, peak_rss_mib, pyplot, shown_path, software, software_line
 
 PROG = "python -m scflow2_training.bench.track"
 DEFAULT_SEQUENCES = ("slow-object", "medium-object", "fast-object", "slow-camera", "fast-camera", "occluder", "hidden")
@@ -286,7 +286,7 @@ def write_markdown(out: Path, data: dict) -> str:
              f"start: the first frame's ground truth turned by {INIT_DEG:.0f} deg and moved by {INIT_MM:.0f} mm; "
              f"{meta['cpu_count']} CPU cores, 1-minute load average {meta['load_start']:.1f} at the start and "
              f"{meta['load_end']:.1f} at the end (other processes share the cores: times are noisy above 1 a core); "
-             f"wall time {meta['wall_s']:.0f} s; peak memory {meta['peak_rss_mib']:.0f} MiB.", "",
+             f"wall time {meta['wall_s']:.0f} s; peak memory {meta['peak_rss_mib']:.0f} MiB. {software_line(meta)}", "",
              f"good: ADD(-S) < {ADD_THRESHOLD} d (ADD-S for symmetric meshes), over the frames where the object is not fully "
              f"hidden; good by ADD-S: the same with ADD-S for every mesh (the shape's fit: blind to a turn about an axis "
              "the view cannot show, such as a mug's with its handle out of sight); "
@@ -435,7 +435,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
             "size": [480, 640], "seed": args.seed, "sequences": list(args.sequences), "icp_skipped": icp_skipped,
             "cpu_count": os.cpu_count(), "load_start": load_start, "load_end": os.getloadavg()[0],
             "threads": refiner.graphs.threads, "wall_s": time.perf_counter() - t_start,
-            "peak_rss_mib": peak_rss_mib()}
+            "peak_rss_mib": peak_rss_mib(), "software": software()}
     data = {"meta": meta, "sequences": sequences, "results": results}
     data["targets"] = targets(results)
     data["per_frame"] = per_frame
