@@ -1,6 +1,6 @@
 """Reports of the benchmark: Markdown tables, JSON and PNG plots of the noise and iteration
 sweeps, the before / after tables of a BOP results file, and the run facts in their headers
-(command line, peak memory). AR and rates are printed x 100."""
+(command line, peak memory, CPU and library versions). AR and rates are printed x 100."""
 
 from __future__ import annotations
 
