@@ -128,7 +128,7 @@ def _time_lines(meta: dict, agg: dict) -> list[str]:
              f"a level, {meta['paper_n']} paper jitter; seed {meta['seed']}; repeats {meta['repeats']}; meshes: "
              f"{meta['meshes']} ({meta['meshes_warmed']} in these frames, each prepared and refined once before timing); "
              f"wall time {meta['wall_s']:.0f} s; peak memory {meta['peak_rss_mib']:.0f} MiB; "
-             f"numpy float32 matmul peak {meta['numpy_peak_gflops']:.1f} GFLOP/s. {software_line(meta)}", "",
+             f"numpy float32 matmul peak {meta['numpy_peak_gflops']:.1f} GFLOP/s.{software_line(meta)}", "",
              *([f"In the same run, alternating case by case with `{meta['paired_with']['model']}` "
                 "(latency_compare.md).", ""] if meta.get("paired_with") else []),
              "Warm refine: the wall time of `refine` on a mesh already prepared and refined once. First refine: "

@@ -50,12 +50,12 @@ def software() -> dict:
     return out
 
 
-def software_line(meta: dict) -> str:
-    """software() as a report's header shows it ("" for a run that did not record it)."""
+def software_line(meta: dict, sep: str = " ") -> str:
+    """sep + software() as a report's header shows it ("" for a run that did not record it)."""
     sw = meta.get("software")
     if not sw:
         return ""
-    return f"CPU: {sw['cpu']}; " + ", ".join(f"{k} {v}" for k, v in sw.items() if k != "cpu") + "."
+    return sep + f"CPU: {sw['cpu']}; " + ", ".join(f"{k} {v}" for k, v in sw.items() if k != "cpu") + "."
 
 
 def _read(path: str) -> str:
@@ -98,7 +98,7 @@ def _header(meta: dict) -> str:
             f"Date: {meta['date']}; model: `{meta['model']}` (iterations: {meta['iterations']}); "
             f"n = {meta['n']} per level; seed {meta['seed']}; meshes: {meta['meshes']}; "
             f"wall time {meta['wall_s']:.0f} s; peak memory {meta['peak_rss_mib']:.0f} MiB (ru_maxrss)"
-            + (f"  \n{software_line(meta)}" if meta.get("software") else ""))
+            + software_line(meta, "  \n"))
 
 
 def sanity_lines(agg_initial: dict) -> list[str]:
@@ -233,8 +233,7 @@ def bop_markdown(res: dict, lmo: bool = False) -> str:
     L += [f"Dataset `{meta['dataset']}`, results `{meta['results']}` ({meta['estimates']} estimates), model "
           f"`{meta['model']}` (iterations: {meta['iterations']}); {meta['date']}; refinement "
           f"{meta['refine_s']:.2f} s ({meta['refine_ms_per_estimate']:.0f} ms per estimate, refine_many per image); "
-          f"wall {meta['wall_s']:.1f} s; peak memory {meta['peak_rss_mib']:.0f} MiB" + (
-              f"; {software_line(meta)}" if meta.get("software") else ""), "",
+          f"wall {meta['wall_s']:.1f} s; peak memory {meta['peak_rss_mib']:.0f} MiB" + software_line(meta, "; "), "",
           "| | targets | AR | AR_VSD | AR_MSSD | AR_MSPD | ADD(-S)<0.1d |", "|---|---|---|---|---|---|---|"]
     for name, r in (("before", b), ("after", a)):
         L.append(f"| {name} | {r['targets']} | {_pct(r['ar'])} | {_pct(r['ar_vsd'])} | {_pct(r['ar_mssd'])} | "

@@ -286,7 +286,7 @@ def write_markdown(out: Path, data: dict) -> str:
              f"start: the first frame's ground truth turned by {INIT_DEG:.0f} deg and moved by {INIT_MM:.0f} mm; "
              f"{meta['cpu_count']} CPU cores, 1-minute load average {meta['load_start']:.1f} at the start and "
              f"{meta['load_end']:.1f} at the end (other processes share the cores: times are noisy above 1 a core); "
-             f"wall time {meta['wall_s']:.0f} s; peak memory {meta['peak_rss_mib']:.0f} MiB. {software_line(meta)}", "",
+             f"wall time {meta['wall_s']:.0f} s; peak memory {meta['peak_rss_mib']:.0f} MiB.{software_line(meta)}", "",
              f"good: ADD(-S) < {ADD_THRESHOLD} d (ADD-S for symmetric meshes), over the frames where the object is not fully "
              f"hidden; good by ADD-S: the same with ADD-S for every mesh (the shape's fit: blind to a turn about an axis "
              "the view cannot show, such as a mug's with its handle out of sight); "
